@@ -102,3 +102,47 @@ def test_infer_tool_on_a_folder(tiny, tmp_path):
                            '--calib', str(d / 'calib.txt'), '--config', cfg, '--checkpoint',
                            ckpt, '--out', str(out)], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode != 0 and 'input not found' in proc.stderr
+
+
+def test_torchscript_export_matches_the_inferencer(tiny, tmp_path):
+    """tools/export.py writes a graph that loads with torch.jit alone and decodes to the
+    inferencer's boxes for the same frame."""
+    from mmengine.dataset import pseudo_collate
+
+    from monogae.apis import MonoGAEInferencer, OUTPUT_NAMES, decode_outputs
+    d, cfg, ckpt = tiny
+    out = tmp_path / 'graph.pt'
+    r = subprocess.run([sys.executable, osp.join(ROOT, 'tools', 'export.py'), cfg, ckpt,
+                        '--calib', str(d / 'calib.txt'), '--out', str(out),
+                        '--ori-shape', '270', '480'],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert 'max abs difference' in r.stdout and out.is_file()
+    graph = torch.jit.load(str(out))
+    inf = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'), score_thr=0.0)
+    img = np.random.RandomState(1).randint(0, 255, (270, 480, 3), np.uint8)
+    ref = inf(img)[0]
+    data = inf.model.data_preprocessor(pseudo_collate([inf._prepare(img, 0, 'x')]), False)
+    with torch.no_grad():
+        outs = graph(data['inputs']['imgs'])
+    assert len(outs) == len(OUTPUT_NAMES)
+    res3d, _ = decode_outputs(inf.model, outs, [ds.metainfo for ds in data['data_samples']])
+    got = res3d[0].bboxes_3d.tensor.numpy()
+    assert got.shape == ref['bboxes_3d'].shape and len(got) > 0
+    np.testing.assert_allclose(got, ref['bboxes_3d'], atol=1e-3, rtol=1e-3)
+    # the file runs with torch alone (no monogae, mmcv or mmdet imported)
+    shape = tuple(data['inputs']['imgs'].shape)
+    code = ('import sys, torch; g = torch.jit.load(sys.argv[1]); '
+            f'o = g(torch.zeros{shape}); '
+            "assert not any(m.startswith(('monogae', 'mmcv', 'mmdet')) for m in sys.modules); "
+            'print(len(o))')
+    alone = subprocess.run([sys.executable, '-c', code, str(out)], capture_output=True,
+                           text=True, timeout=300)
+    assert alone.returncode == 0 and alone.stdout.strip() == str(len(OUTPUT_NAMES)), \
+        alone.stderr[-2000:]
+    # clear error for a missing checkpoint
+    bad = subprocess.run([sys.executable, osp.join(ROOT, 'tools', 'export.py'), cfg,
+                          str(d / 'missing.pth'), '--calib', str(d / 'calib.txt'),
+                          '--out', str(tmp_path / 'x.pt')],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and 'checkpoint not found' in bad.stderr

@@ -114,6 +114,38 @@ def test_predict_outputs_flip_and_visualisation_hooks():
     assert torch.allclose(bb[:, 0], (w_img - p2.bboxes[:, 2]).clamp(0, w_img), atol=1e-4)
 
 
+def test_optimize_for_inference_keeps_outputs_and_refuses_training():
+    model = build(small_model_cfg(test_cfg=dict(max_per_img=7, score_thr=0.0)))
+    model.eval()
+    # non-trivial BN statistics, so that folding them into the convolutions matters
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    batch = make_fake_batch(2, HW, num_objects=(2, 1), seed=6)
+    fast = copy.deepcopy(model).optimize_for_inference()
+    n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in fast.backbone.modules())
+    assert n_bn == 0  # every backbone BN folded
+    assert fast.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        ref = model(**model.data_preprocessor(copy.deepcopy(batch), False), mode='tensor')
+        out = fast(**fast.data_preprocessor(copy.deepcopy(batch), False), mode='tensor')
+        p_ref = model(**model.data_preprocessor(copy.deepcopy(batch), False), mode='predict')
+        p_out = fast(**fast.data_preprocessor(copy.deepcopy(batch), False), mode='predict')
+    for key in ('cls', 'depth', 'ground_map'):
+        a, b = ref[key], out[key]
+        assert a.shape == b.shape
+        assert (a - b).abs().max() < 1e-4 * max(1.0, float(a.abs().max())), key
+    a = p_ref[0].pred_instances_3d.bboxes_3d.tensor
+    b = p_out[0].pred_instances_3d.bboxes_3d.tensor
+    assert a.shape == b.shape and torch.allclose(a, b, atol=1e-3, rtol=1e-4)
+    with pytest.raises(RuntimeError, match='cannot be trained'):
+        _losses(fast, batch)
+
+
 def test_padded_batch_uses_masks():
     model = build(small_model_cfg())
     model.eval()

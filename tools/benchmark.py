@@ -12,9 +12,14 @@ geometrically consistent frames (``monogae.models.testing.make_fake_batch``):
   network, post-processing) under ``torch.inference_mode``, median of ``--repeats``
   after ``--warmup`` runs; ``stages_ms``: the same runs split into preprocess,
   backbone, neck, pre_transformer, ground module, visual encoder, pre_decoder,
-  decoder, head and post-processing (``other`` is the remainder);
-* ``latency_ms_mmcv_msda`` (CPU): the same with mmcv's PyTorch fallback for every
-  deformable attention ("before"), and ``speedup_vs_mmcv_msda``;
+  decoder, head and post-processing (``other`` is the remainder).
+  The timed model is a copy rewritten by ``model.optimize_for_inference()`` (conv-BN
+  fusion, channels-last backbone; ``--no-optimize`` skips it), and
+  ``optimized_max_abs_diff`` is the largest difference of its raw outputs from the
+  original's;
+* ``latency_ms_before`` (CPU): the same runs with the model as built and mmcv's
+  PyTorch fallback for every deformable attention ("before"), with
+  ``stages_ms_before`` and ``speedup_vs_before``;
 * ``train_step_ms``: ``model.train_step`` (preprocess, loss, backward, optimiser
   step of the config's ``optim_wrapper``, else AdamW) per batch;
 * ``params`` / ``params_trainable``; ``gflops``: FLOPs of one inference forward per
@@ -256,6 +261,20 @@ def encoder_msda_cfg(cfg):
 
 
 # ------------------------------------------------------------------------- measures
+def raw_output_diff(ref_model, model, data):
+    """Max abs difference of the raw network outputs ('tensor' mode) of two models."""
+    ref_model.eval()
+    model.eval()
+    with torch.inference_mode():
+        a = ref_model(**ref_model.data_preprocessor(data, False), mode='tensor')
+        b = model(**model.data_preprocessor(data, False), mode='tensor')
+    diff = 0.0
+    for k, v in a.items():
+        if torch.is_tensor(v) and torch.is_tensor(b.get(k)):
+            diff = max(diff, (v.float() - b[k].float()).abs().max().item())
+    return diff
+
+
 def time_inference(model, data, device, warmup, repeats, autocast=None, stages=True):
     """Median-ready inference times (ms per batch) and median per-stage times."""
     timer = StageTimer(model_stages(model), device) if stages else None
@@ -402,7 +421,11 @@ def parse_args(argv=None):
     p.add_argument('--no-train', action='store_true')
     p.add_argument('--no-flops', action='store_true')
     p.add_argument('--no-baseline', action='store_true',
-                   help="skip the latency with mmcv's MSDA fallback (CPU)")
+                   help="skip the 'before' latency (mmcv's MSDA fallback, no "
+                        "optimize_for_inference; CPU)")
+    p.add_argument('--no-optimize', action='store_true',
+                   help='measure inference without model.optimize_for_inference() '
+                        '(conv-BN fusion, channels-last backbone)')
     p.add_argument('--no-msda', action='store_true', help='skip the MSDA micro-benchmark')
     p.add_argument('--msda-repeats', type=int, default=3)
     p.add_argument('--no-pipeline', action='store_true')
@@ -448,7 +471,18 @@ def run(args):
     mem.reset()
     # at least one warm-up: the first call pays one-off costs (oneDNN primitives,
     # allocator growth, kernel build) that would distort the comparison below
-    totals, stages = time_inference(model, data, device, max(1, args.warmup), args.repeats)
+    # inference runs on a copy rewritten by optimize_for_inference (conv-BN fusion,
+    # channels-last backbone); the trainable original serves the 'before' run, the
+    # FLOP count and the training step
+    infer_model = model
+    if not args.no_optimize and hasattr(model, 'optimize_for_inference'):
+        infer_model = copy.deepcopy(model).optimize_for_inference()
+        res['optimized_max_abs_diff'] = raw_output_diff(model, infer_model, data)
+        log('optimize_for_inference: max abs difference of the raw outputs '
+            f"{res['optimized_max_abs_diff']:.2e}")
+    res['optimized'] = infer_model is not model
+    totals, stages = time_inference(infer_model, data, device, max(1, args.warmup),
+                                    args.repeats)
     res['peak_mem_mb'] = mem.peak_mb()
     res['peak_mem_method'] = mem.method
     res['latency_batch_ms'] = _median(totals)
@@ -458,7 +492,8 @@ def run(args):
     log(f"latency: {res['latency_ms']:.1f} ms/image (batch {args.batch}); stages (ms): "
         + ', '.join(f'{k} {v:.1f}' for k, v in stages.items()))
 
-    # before: every deformable attention on mmcv's PyTorch fallback
+    # before: every deformable attention on mmcv's PyTorch fallback, and the model
+    # as built (no conv-BN fusion, NCHW backbone)
     if device.type == 'cpu' and not args.no_baseline:
         msda_mod.set_msda_backend('mmcv')
         try:
@@ -466,11 +501,12 @@ def run(args):
                                                max(1, args.repeats // 2))
         finally:
             msda_mod.set_msda_backend(None)
-        res['latency_ms_mmcv_msda'] = _median(base) / args.batch
-        res['stages_ms_mmcv_msda'] = base_stages
-        res['speedup_vs_mmcv_msda'] = res['latency_ms_mmcv_msda'] / res['latency_ms']
-        log(f"latency with mmcv's MSDA fallback: {res['latency_ms_mmcv_msda']:.1f} ms/image "
-            f"(x{res['speedup_vs_mmcv_msda']:.2f})")
+        res['latency_ms_before'] = _median(base) / args.batch
+        res['stages_ms_before'] = base_stages
+        res['speedup_vs_before'] = res['latency_ms_before'] / res['latency_ms']
+        log(f"before (mmcv's MSDA fallback, not optimized): "
+            f"{res['latency_ms_before']:.1f} ms/image (x{res['speedup_vs_before']:.2f}); "
+            'stages (ms): ' + ', '.join(f'{k} {v:.1f}' for k, v in base_stages.items()))
 
     # FLOPs and utilisation
     if not args.no_flops:
@@ -500,8 +536,8 @@ def run(args):
         amp = dict(dtype=str(amp_dtype).replace('torch.', ''))
         amp['matmul_peak_gflops'] = measure_matmul_peak(device, amp_dtype)
         ac = torch.autocast(device.type, dtype=amp_dtype)
-        t, st = time_inference(model, data, device, max(1, args.warmup), args.repeats,
-                               autocast=ac)
+        t, st = time_inference(infer_model, data, device, max(1, args.warmup),
+                               args.repeats, autocast=ac)
         amp['latency_ms'] = _median(t) / args.batch
         amp['stages_ms'] = st
         if device.type == 'cuda' and not args.no_train:

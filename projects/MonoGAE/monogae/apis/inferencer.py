@@ -58,10 +58,12 @@ class MonoGAEInferencer:
             used by the ground-map targets only, optional for inference.
         device (str): 'cpu' or 'cuda'.
         score_thr (float): predictions below are dropped.
+        optimize (bool): apply ``model.optimize_for_inference()`` (conv-BN fusion,
+            channels-last backbone; same results within float32 rounding, faster).
     """
 
     def __init__(self, config, checkpoint, cam2img, denorm=None, device='cpu',
-                 score_thr=0.2):
+                 score_thr=0.2, optimize=True):
         from mmengine.config import Config
         from mmengine.dataset import Compose
         from mmengine.runner import load_checkpoint
@@ -93,6 +95,8 @@ class MonoGAEInferencer:
             raise InferenceError(f'checkpoint {checkpoint} does not fit the model of the '
                                  f'config: {matched} of {len(own)} tensors match')
         self.model.to(device).eval()
+        if optimize and hasattr(self.model, 'optimize_for_inference'):
+            self.model.optimize_for_inference()
         self.device = device
         self.cam2img = _as_cam2img(cam2img)
         self.denorm = _as_denorm(denorm)
@@ -152,6 +156,26 @@ class MonoGAEInferencer:
             for sample in samples:
                 out.append(self._to_dict(sample, format_kitti_line))
         return out
+
+    def export_torchscript(self, path, image=None, ori_shape=(1080, 1920), atol=1e-3):
+        """Trace the network for this camera and ``image``'s size (or ``ori_shape``
+        (H, W) of the original frames) into a TorchScript file; see
+        :mod:`monogae.apis.export` for what the graph contains.
+
+        Returns ``(traced module, max abs difference from the eager model, data)``,
+        ``data`` being the collated example the graph was traced and checked on.
+        """
+        from mmengine.dataset import pseudo_collate
+
+        from .export import export_torchscript
+        if image is None:
+            h, w = (int(v) for v in ori_shape)
+            if h <= 0 or w <= 0:
+                raise InferenceError(f'export: invalid image size {ori_shape}')
+            image = np.zeros((h, w, 3), np.uint8)
+        data = pseudo_collate([self._prepare(image, 0, 'export')])
+        traced, diff = export_torchscript(self.model, data, path, atol=atol)
+        return traced, diff, data
 
     def _to_dict(self, sample, format_kitti_line):
         p3 = sample.pred_instances_3d

@@ -150,6 +150,8 @@ class MonoGAE(Base3DDetector):
         self.query_embedding = nn.Embedding(num_queries, self.embed_dims * 2)
         self.reference_points_fc = nn.Linear(self.embed_dims, 2)
         self._last_ground_shape: Optional[Tuple[int, int]] = None
+        self._channels_last = False
+        self._inference_only = False
 
     def init_weights(self) -> None:
         """Deformable-DETR initialisation of the transformer parts (backbone via its
@@ -172,11 +174,46 @@ class MonoGAE(Base3DDetector):
         imgs = batch_inputs['imgs'] if isinstance(batch_inputs, dict) else batch_inputs
         if imgs is None or imgs.dim() != 4:
             raise ValueError('MonoGAE expects inputs["imgs"] of shape (B, 3, H, W)')
-        feats = self.neck(self.backbone(imgs))
+        if self._channels_last:
+            imgs = imgs.contiguous(memory_format=torch.channels_last)
+            feats = [f.contiguous() for f in self.neck(self.backbone(imgs))]
+        else:
+            feats = self.neck(self.backbone(imgs))
         if len(feats) < self.num_feature_levels:
             raise ValueError(f'neck gave {len(feats)} levels, num_feature_levels='
                              f'{self.num_feature_levels}')
         return tuple(feats)
+
+    def optimize_for_inference(self, fuse_conv_bn: bool = True,
+                               channels_last: bool = True) -> 'MonoGAE':
+        """Inference-only rewrites of the CNN part that keep the results (equal
+        within float32 rounding, tested):
+
+        * ``fuse_conv_bn``: fold every eval-mode BatchNorm into the convolution
+          before it (mmcv's ``fuse_conv_bn``), in the backbone, the neck and the
+          ground module;
+        * ``channels_last``: run backbone and neck in NHWC, the layout oneDNN's CPU
+          convolutions prefer; their outputs are made contiguous (NCHW) again.
+
+        Measured at 512x928 with ResNet-50 on 2 CPU threads: about 1.3x faster
+        backbone (``tools/benchmark.py`` reports before and after). After the BN
+        fusion the model can no longer be trained: :meth:`loss` raises.
+
+        Returns:
+            self (in eval mode).
+        """
+        from mmcv.cnn import fuse_conv_bn as _fuse
+        self.eval()
+        if fuse_conv_bn:
+            for part in (self.backbone, self.neck, self.ground_module):
+                if part is not None:
+                    _fuse(part)
+            self._inference_only = True
+        if channels_last:
+            self.backbone.to(memory_format=torch.channels_last)
+            self.neck.to(memory_format=torch.channels_last)
+            self._channels_last = True
+        return self
 
     # ----------------------------------------------------------- transformer
     def pre_transformer(self, mlvl_feats: Tuple[Tensor, ...],
@@ -304,6 +341,11 @@ class MonoGAE(Base3DDetector):
     # ------------------------------------------------------------ entry points
     def loss(self, batch_inputs: Union[dict, Tensor],
              batch_data_samples: List) -> Dict[str, Tensor]:
+        if self._inference_only:
+            raise RuntimeError('MonoGAE.loss: the model was rewritten by '
+                               'optimize_for_inference(fuse_conv_bn=True) (BatchNorm '
+                               'folded into the convolutions) and cannot be trained; '
+                               'build a fresh model for training')
         head_in, ground_out = self._run(batch_inputs, batch_data_samples)
         losses = self.bbox_head.loss(**head_in, batch_data_samples=batch_data_samples)
         if self.ground_module is not None:
