@@ -38,6 +38,8 @@ def parse_args(argv=None):
     p.add_argument('--score-thr', type=float, default=0.2)
     p.add_argument('--device', default='cpu')
     p.add_argument('--max-frames', type=int, default=None, help='video: stop after N frames')
+    p.add_argument('--amp', action='store_true',
+                   help='bf16 autocast on CPU (fp16 on CUDA): faster, bf16 rounding')
     p.add_argument('--no-optimize', action='store_true',
                    help='keep the model as built (no conv-BN fusion / channels-last)')
     return p.parse_args(argv)
@@ -87,7 +89,8 @@ def main(argv=None):
     try:
         inf = MonoGAEInferencer(args.config, args.checkpoint, cam2img=args.calib,
                                 denorm=args.denorm, device=args.device,
-                                score_thr=args.score_thr, optimize=not args.no_optimize)
+                                score_thr=args.score_thr, optimize=not args.no_optimize,
+                                amp=args.amp)
     except (CalibrationError, InferenceError) as e:
         raise SystemExit(f'[infer] {e}')
     os.makedirs(osp.join(args.out, 'kitti'), exist_ok=True)

@@ -60,10 +60,12 @@ class MonoGAEInferencer:
         score_thr (float): predictions below are dropped.
         optimize (bool): apply ``model.optimize_for_inference()`` (conv-BN fusion,
             channels-last backbone; same results within float32 rounding, faster).
+        amp (bool): run the network under bf16 autocast (CPU) / fp16 (CUDA): faster
+            where the CPU has bf16 units, results differ within bf16 rounding.
     """
 
     def __init__(self, config, checkpoint, cam2img, denorm=None, device='cpu',
-                 score_thr=0.2, optimize=True):
+                 score_thr=0.2, optimize=True, amp=False):
         from mmengine.config import Config
         from mmengine.dataset import Compose
         from mmengine.runner import load_checkpoint
@@ -98,6 +100,7 @@ class MonoGAEInferencer:
         if optimize and hasattr(self.model, 'optimize_for_inference'):
             self.model.optimize_for_inference()
         self.device = device
+        self.amp = bool(amp)
         self.cam2img = _as_cam2img(cam2img)
         self.denorm = _as_denorm(denorm)
         self.score_thr = score_thr
@@ -152,7 +155,13 @@ class MonoGAEInferencer:
         for s in range(0, len(images), batch_size):
             batch = [self._prepare(img, s + i, names[s + i])
                      for i, img in enumerate(images[s:s + batch_size])]
-            samples = self.model.test_step(pseudo_collate(batch))
+            if self.amp:
+                dev = 'cuda' if str(self.device).startswith('cuda') else 'cpu'
+                dtype = torch.float16 if dev == 'cuda' else torch.bfloat16
+                with torch.autocast(dev, dtype=dtype):
+                    samples = self.model.test_step(pseudo_collate(batch))
+            else:
+                samples = self.model.test_step(pseudo_collate(batch))
             for sample in samples:
                 out.append(self._to_dict(sample, format_kitti_line))
         return out
@@ -180,11 +189,11 @@ class MonoGAEInferencer:
     def _to_dict(self, sample, format_kitti_line):
         p3 = sample.pred_instances_3d
         keep = (p3.scores_3d >= self.score_thr).cpu().numpy()
-        boxes = p3.bboxes_3d.tensor.cpu().numpy()[keep]
-        scores = p3.scores_3d.cpu().numpy()[keep]
+        boxes = p3.bboxes_3d.tensor.float().cpu().numpy()[keep]  # (bf16 under amp)
+        scores = p3.scores_3d.float().cpu().numpy()[keep]
         labels = p3.labels_3d.cpu().numpy()[keep]
         if 'pred_instances' in sample and len(sample.pred_instances.bboxes) == len(keep):
-            b2d = sample.pred_instances.bboxes.cpu().numpy()[keep]
+            b2d = sample.pred_instances.bboxes.float().cpu().numpy()[keep]
         else:
             b2d = np.zeros((len(boxes), 4), np.float32)
         names = [self.classes[int(l)] if int(l) < len(self.classes) else str(int(l))
