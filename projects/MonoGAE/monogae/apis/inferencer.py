@@ -25,13 +25,11 @@ class InferenceError(RuntimeError):
 def _as_cam2img(cam2img):
     if isinstance(cam2img, str):
         return read_cam2img(cam2img)
-    K = np.asarray(cam2img, dtype=np.float64)
-    if K.shape not in ((3, 3), (3, 4), (4, 4)) or not np.isfinite(K).all():
-        raise CalibrationError(f'cam2img: expected a finite 3x3, 3x4 or 4x4 matrix, got '
-                               f'shape {K.shape}')
-    out = np.eye(4)
-    out[:K.shape[0], :K.shape[1]] = K
-    return out
+    from monogae.ground import as_cam2img
+    try:
+        return as_cam2img(cam2img)
+    except ValueError as e:
+        raise CalibrationError(str(e)) from None
 
 
 def _as_denorm(denorm):

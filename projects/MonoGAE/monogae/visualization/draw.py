@@ -28,15 +28,13 @@ def box_corners(boxes):
 
 
 def project(points, cam2img):
-    """Project camera points ``(..., 3)`` to pixels ``(..., 2)`` and depths ``(...)``."""
-    K = np.asarray(cam2img, dtype=np.float64)
-    P = np.eye(4)
-    P[:K.shape[0], :K.shape[1]] = K
-    pts = np.asarray(points, dtype=np.float64)
-    hom = np.concatenate([pts, np.ones(pts.shape[:-1] + (1,))], -1) @ P.T
-    z = hom[..., 2]
-    uv = hom[..., :2] / np.where(np.abs(z) < 1e-6, 1e-6, z)[..., None]
-    return uv, z
+    """Project camera points ``(..., 3)`` to pixels ``(..., 2)`` and depths ``(...)``
+    (:func:`monogae.ground.project_points` in float64; pixels of points at depth ~0
+    are made finite, callers drop points with small depth)."""
+    from monogae.ground import project_points
+    uv, z = project_points(np.asarray(points, dtype=np.float64),
+                           np.asarray(cam2img, dtype=np.float64))
+    return np.nan_to_num(uv, nan=0.0, posinf=1e6, neginf=-1e6), z
 
 
 def draw_boxes_3d(img, boxes, cam2img, colors=None, labels=None, thickness=2,
