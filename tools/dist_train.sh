@@ -5,15 +5,7 @@
 # PYTHON (interpreter, default python) and PORT (default 29500; one per concurrent
 # job) come from the environment.  Slurm and details: docs/reliability.md.
 # CPU machines use the gloo backend automatically (mmengine picks it without CUDA).
+# The torchrun command itself: dist_launch.sh.
 CONFIG=$1
 GPUS=$2
-NNODES=${NNODES:-1}
-NODE_RANK=${NODE_RANK:-0}
-PORT=${PORT:-29500}
-MASTER_ADDR=${MASTER_ADDR:-"127.0.0.1"}
-PYTHON=${PYTHON:-python}
-PYTHONPATH="$(dirname "$0")/..":${PYTHONPATH:-} \
-$PYTHON -m torch.distributed.run \
-    --nnodes=$NNODES --node_rank=$NODE_RANK --master_addr=$MASTER_ADDR \
-    --nproc_per_node=$GPUS --master_port=$PORT \
-    "$(dirname "$0")/train.py" "$CONFIG" --launcher pytorch "${@:3}"
+exec bash "$(dirname "$0")/dist_launch.sh" "$GPUS" train.py "$CONFIG" --launcher pytorch "${@:3}"

@@ -3,7 +3,8 @@
 Formats (the datasets' own):
 * Rope3D calibration text: one line ``P2: p00 p01 ... p23`` (3x4, row-major).
 * Rope3D ground plane (``denorm``) text: one line ``a b c d`` (convention of
-  docs/conventions.md; it is normalised and oriented on reading).
+  docs/conventions.md; it is normalised and oriented on reading), read by the owner
+  of that format, :func:`monogae.ground.load_denorm`.
 * DAIR-V2X-I ``calib/camera_intrinsic/{id}.json``: ``cam_K`` (9 numbers, row-major);
   a 3x4 ``P`` is used when ``cam_K`` is absent.
 * A JSON with a ``denorm``/``ground_plane`` key (4 numbers) or a ``.txt`` as above
@@ -33,20 +34,28 @@ def _numbers(values, path, field, count):
     return arr
 
 
-def _read_text(path):
+def _check_file(path):
     if not osp.isfile(path):
         raise CalibrationError(f'{path}: file not found')
+
+
+def _read_text(path):
+    _check_file(path)
     with open(path) as f:
         return f.read()
+
+
+def _read_json(path):
+    try:
+        return json.loads(_read_text(path))
+    except json.JSONDecodeError as e:
+        raise CalibrationError(f'{path}: malformed JSON ({e})') from None
 
 
 def read_cam2img(path):
     """Intrinsics of a calibration file as a 4x4 ``cam2img`` (float64)."""
     if str(path).endswith('.json'):
-        try:
-            data = json.loads(_read_text(path))
-        except json.JSONDecodeError as e:
-            raise CalibrationError(f'{path}: malformed JSON ({e})') from None
+        data = _read_json(path)
         if not isinstance(data, dict):
             raise CalibrationError(f'{path}: expected a JSON object with "cam_K"')
         if 'cam_K' in data:
@@ -75,19 +84,20 @@ def read_cam2img(path):
 
 def read_denorm(path):
     """Ground plane ``(4,)`` of a ``denorm`` text or JSON file, normalised, ``b < 0``."""
+    from monogae.ground import load_denorm, normalize_plane
     if str(path).endswith('.json'):
-        try:
-            data = json.loads(_read_text(path))
-        except json.JSONDecodeError as e:
-            raise CalibrationError(f'{path}: malformed JSON ({e})') from None
+        data = _read_json(path)
         key = next((k for k in ('denorm', 'ground_plane', 'plane') if isinstance(data, dict)
                     and k in data), None)
         if key is None:
             raise CalibrationError(f'{path}: no "denorm" field')
         plane = _numbers(np.ravel(data[key]), path, key, 4)
     else:
-        plane = _numbers(_read_text(path).split(), path, 'denorm', 4)
-    from monogae.ground import normalize_plane
+        _check_file(path)
+        try:  # the denorm text format: its reader's messages name the file and the values
+            plane = load_denorm(path, normalize=False)
+        except ValueError as e:
+            raise CalibrationError(str(e)) from None
     try:
         return np.asarray(normalize_plane(plane, field=f'{path}: denorm'), np.float64)
     except ValueError as e:

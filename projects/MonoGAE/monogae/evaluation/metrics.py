@@ -36,13 +36,27 @@ def _np(x):
     return x
 
 
+def _levels(difficulty_levels: Sequence) -> tuple:
+    """``DifficultyLevel`` objects or their keyword dicts -> a tuple of
+    ``DifficultyLevel``."""
+    return tuple(lv if isinstance(lv, DifficultyLevel) else DifficultyLevel(
+        **lv) for lv in difficulty_levels)
+
+
 class _RoadsideMetricBase(BaseMetric):
-    """Shared: collecting predictions, the info file, protocol, submission."""
+    """Shared: collecting predictions, the info file, protocol, submission.
+
+    The keyword arguments ``max_distance``, ``roi_mask``, ``roi_min_row``,
+    ``bbox_source``, ``device``, ``format_only``, ``submission_prefix``,
+    ``prefix`` and ``collect_device`` of both metrics are this class's (one
+    set of defaults, see :class:`RoadsideKittiMetric`).
+    """
 
     default_prefix = 'Roadside'
 
     def __init__(self,
                  ann_file: str,
+                 metric: str = 'R40',
                  classes: Optional[Sequence[str]] = None,
                  class_merge: Optional[Mapping[str, Sequence[str]]] = None,
                  max_distance: Optional[float] = None,
@@ -63,7 +77,10 @@ class _RoadsideMetricBase(BaseMetric):
                              'projected')
         if max_distance is not None and not max_distance > 0:
             raise ValueError(f'max_distance must be > 0, got {max_distance}')
+        if metric not in ('R40', 'R11'):
+            raise ValueError(f"metric must be 'R40' or 'R11', got {metric!r}")
         self.ann_file = ann_file
+        self.metric = metric
         self.classes = list(classes) if classes is not None else None
         self.class_merge = dict(class_merge) if class_merge else None
         self.max_distance = max_distance
@@ -147,6 +164,27 @@ class _RoadsideMetricBase(BaseMetric):
         return RoiMask(self.roi_mask, self.roi_min_row) \
             if self.roi_mask else None
 
+    def _check_gt(self, gts: List[dict], names: List[str]) -> None:
+        """Checks of the GT annos before the protocol (none here)."""
+
+    def _evaluated_annos(self, results: List[dict], drop_unmapped_gt: bool):
+        """``(gts, dts, infos)`` after the protocol (class merging, ROI mask,
+        maximum distance), or ``None`` with ``format_only``; the submission
+        files are written first when ``submission_prefix`` is set."""
+        gts, dts, infos, names = self._collect(results)
+        if self.submission_prefix is not None:
+            self._write_submission(dts, infos)
+        if self.format_only:
+            return None
+        self._check_gt(gts, names)
+        fxs = [
+            i.cam2img[0, 0] if i.cam2img is not None else None for i in infos
+        ]
+        gts, dts, _ = apply_protocol(gts, dts, self.class_merge,
+                                     drop_unmapped_gt, self._roi(), fxs,
+                                     self.max_distance, names)
+        return gts, dts, infos
+
 
 @METRICS.register_module()
 class RoadsideKittiMetric(_RoadsideMetricBase):
@@ -171,18 +209,20 @@ class RoadsideKittiMetric(_RoadsideMetricBase):
             predictions (e.g. ``dict(Car=['Car', 'Van', 'Truck', 'Bus'])``).
         similar_classes: GT names ignored per class (default KITTI's Van for
             Car, Person_sitting for Pedestrian).
+        compute_aos: also report AOS (keyword only).
         max_distance: drop GT and predictions farther than this (m, ground
             distance ``hypot(x, z)``).
         roi_mask: mask image or per-camera mask folder (:class:`RoiMask`).
         roi_min_row: first image row of the ROI (Rope3D devkit: 200).
         bbox_source: 2D boxes of predictions: ``'auto'``, ``'pred'`` or
             ``'projected'`` (see :func:`predictions_to_annos`).
-        compute_aos: also report AOS.
         device: overlap device (``'auto'``: numba.cuda when a GPU exists).
         format_only: only write KITTI text files.
         submission_prefix: folder for ``{sample_idx}.txt`` result files.
         prefix: metric-name prefix (default ``'Roadside'``).
         collect_device: ``'cpu'`` or ``'gpu'``.
+        (``max_distance`` ... ``collect_device``: keyword arguments, passed on
+        to the shared base class.)
 
     Result keys: ``'<cls>/AP3D_R40_<easy|moderate|hard>@<iou>'`` and the
     same with ``APBEV`` and ``AP2D`` (their own thresholds), AP in percent.
@@ -197,30 +237,19 @@ class RoadsideKittiMetric(_RoadsideMetricBase):
                  difficulty_levels: Optional[Sequence] = None,
                  class_merge: Optional[Mapping[str, Sequence[str]]] = None,
                  similar_classes: Optional[Mapping[str, Sequence[str]]] = None,
-                 max_distance: Optional[float] = None,
-                 roi_mask: Optional[str] = None,
-                 roi_min_row: int = 200,
-                 bbox_source: str = 'auto',
+                 *,
                  compute_aos: bool = False,
-                 device: str = 'auto',
-                 format_only: bool = False,
-                 submission_prefix: Optional[str] = None,
-                 prefix: Optional[str] = None,
-                 collect_device: str = 'cpu') -> None:
-        super().__init__(ann_file, classes, class_merge, max_distance,
-                         roi_mask, roi_min_row, bbox_source, device,
-                         format_only, submission_prefix, prefix,
-                         collect_device)
-        if metric not in ('R40', 'R11'):
-            raise ValueError(f"metric must be 'R40' or 'R11', got {metric!r}")
-        self.metric = metric
+                 **kwargs) -> None:
+        super().__init__(ann_file,
+                         metric=metric,
+                         classes=classes,
+                         class_merge=class_merge,
+                         **kwargs)
         self.iou_thresholds = iou_thresholds if iou_thresholds is not None \
             else dict(DEFAULT_IOU)
         self.difficulty_mode = difficulty_mode
         if difficulty_levels is not None:
-            self.levels = tuple(
-                lv if isinstance(lv, DifficultyLevel) else DifficultyLevel(
-                    **lv) for lv in difficulty_levels)
+            self.levels = _levels(difficulty_levels)
         else:
             self.levels = levels_of_mode(difficulty_mode)
         self.similar_classes = similar_classes
@@ -236,21 +265,16 @@ class RoadsideKittiMetric(_RoadsideMetricBase):
                                  roi_mask=self.roi_mask,
                                  frames=n_frames)
 
-    def compute_metrics(self, results: List[dict]) -> Dict[str, float]:
-        gts, dts, infos, names = self._collect(results)
-        if self.submission_prefix is not None:
-            self._write_submission(dts, infos)
-        if self.format_only:
-            return {}
+    def _check_gt(self, gts: List[dict], names: List[str]) -> None:
         if self.difficulty_mode == 'dair':
             for g, where in zip(gts, names):
                 check_dair_states(g, where)
-        roi = self._roi()
-        fxs = [
-            i.cam2img[0, 0] if i.cam2img is not None else None for i in infos
-        ]
-        gts, dts, _ = apply_protocol(gts, dts, self.class_merge, False, roi,
-                                     fxs, self.max_distance, names)
+
+    def compute_metrics(self, results: List[dict]) -> Dict[str, float]:
+        annos = self._evaluated_annos(results, drop_unmapped_gt=False)
+        if annos is None:
+            return {}
+        gts, dts, _ = annos
         classes = self.classes or (list(self.class_merge)
                                    if self.class_merge else self._ds_classes)
         metrics, raw = evaluate_kitti(gts,
@@ -313,26 +337,14 @@ class Rope3DMetric(_RoadsideMetricBase):
                  min_height_3d: float = 1.0,
                  weights: Sequence[float] = (8, 2),
                  pedestrian_ry_from_gt: bool = True,
-                 max_distance: Optional[float] = None,
-                 roi_mask: Optional[str] = None,
-                 roi_min_row: int = 200,
-                 bbox_source: str = 'auto',
-                 device: str = 'auto',
-                 format_only: bool = False,
-                 submission_prefix: Optional[str] = None,
-                 prefix: Optional[str] = None,
-                 collect_device: str = 'cpu') -> None:
-        super().__init__(ann_file, classes, class_merge, max_distance,
-                         roi_mask, roi_min_row, bbox_source, device,
-                         format_only, submission_prefix, prefix,
-                         collect_device)
-        if metric not in ('R40', 'R11'):
-            raise ValueError(f"metric must be 'R40' or 'R11', got {metric!r}")
-        self.metric = metric
+                 **kwargs) -> None:
+        super().__init__(ann_file,
+                         metric=metric,
+                         classes=classes,
+                         class_merge=class_merge,
+                         **kwargs)
         self.iou_thresholds = iou_thresholds
-        self.levels = tuple(
-            lv if isinstance(lv, DifficultyLevel) else DifficultyLevel(**lv)
-            for lv in difficulty_levels) if difficulty_levels else \
+        self.levels = _levels(difficulty_levels) if difficulty_levels else \
             OVERALL_DIFFICULTY
         self.match_iou = match_iou
         self.min_height_3d = min_height_3d
@@ -340,17 +352,10 @@ class Rope3DMetric(_RoadsideMetricBase):
         self.pedestrian_ry_from_gt = pedestrian_ry_from_gt
 
     def compute_metrics(self, results: List[dict]) -> Dict[str, float]:
-        gts, dts, infos, names = self._collect(results)
-        if self.submission_prefix is not None:
-            self._write_submission(dts, infos)
-        if self.format_only:
+        annos = self._evaluated_annos(results, drop_unmapped_gt=True)
+        if annos is None:
             return {}
-        fxs = [
-            i.cam2img[0, 0] if i.cam2img is not None else None for i in infos
-        ]
-        gts, dts, _ = apply_protocol(gts, dts, self.class_merge, True,
-                                     self._roi(), fxs, self.max_distance,
-                                     names)
+        gts, dts, infos = annos
         metrics, raw = evaluate_rope3d(
             gts,
             dts, [i.denorm for i in infos],

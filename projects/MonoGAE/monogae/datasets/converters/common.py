@@ -22,15 +22,16 @@ from __future__ import annotations
 import json
 import os
 import os.path as osp
+import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from multiprocessing import get_context
-from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..geometry import (box_iou_2d, gravity_centers, kitti_difficulty, observation_angle,
-                        project_points, projected_boxes_2d, wrap_angle)
+                        point_plane_height, project_points, projected_boxes_2d, wrap_angle)
 
 INFO_VERSION = '1.1'
 MIN_DEPTH = 0.5  # gravity centres closer than this along camera z: "behind the camera"
@@ -160,6 +161,30 @@ def consistency_ious(boxes: np.ndarray, boxes_2d: np.ndarray, cam2img, img_wh,
 
 def matrix4(m) -> List[List[float]]:
     return [[float(v) for v in row] for row in np.asarray(m, dtype=np.float64)]
+
+
+def finish_frame(res: FrameResult, instances: List[dict], boxes: Sequence, boxes_2d: Sequence,
+                 names: Sequence[str], cam2img, img_wh, plane, sample_idx, img_path: str,
+                 lidar2cam) -> FrameResult:
+    """Complete ``res`` for a converted frame: the 2D/3D consistency IoUs and the bottom
+    centres of the kept objects (camera boxes ``boxes``, annotated 2D boxes ``boxes_2d``,
+    classes ``names``) and the info entry (see the module doc); ``img_path`` is relative to
+    the info file's folder."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    plain, aligned = consistency_ious(boxes, np.asarray(boxes_2d).reshape(-1, 4), cam2img, img_wh,
+                                      plane)
+    res.ious = list(zip(names, plain.tolist(), aligned.tolist()))
+    res.bottoms = boxes[:, :3].copy()
+    w, h = img_wh
+    res.info = dict(
+        sample_idx=sample_idx,
+        frame_id=res.frame_id,
+        images=dict(CAM2=dict(img_path=img_path, height=h, width=w, cam2img=matrix4(cam2img),
+                              lidar2cam=matrix4(lidar2cam))),
+        denorm=[float(v) for v in plane],
+        instances=instances,
+    )
+    return res
 
 
 def run_frames(fn: Callable, tasks: Sequence, workers: int, desc: str) -> List[FrameResult]:
@@ -325,3 +350,29 @@ class Summary:
     def write(self, path: str) -> None:
         with open(path, 'w') as f:
             json.dump(self.as_dict(), f, indent=1, sort_keys=False, default=float)
+
+
+def finish_conversion(results: List[FrameResult], summary: Summary, t0: float, out: str,
+                      file_prefix: str, listed: Mapping[str, int], classes: Sequence[str],
+                      dataset: str, version: str, extra_meta: Optional[dict],
+                      log=print) -> Summary:
+    """The end of a conversion, shared by the converters: the ground residuals of the
+    labelled frames, the elapsed time (since ``t0``), one ``{file_prefix}_infos_{split}.pkl``
+    and one summary row per split of ``listed`` (split -> number of listed frames, in
+    order), then ``{file_prefix}_convert_summary.json`` and the printed table."""
+    for r in results:
+        if r.info is not None and r.labelled and len(r.bottoms):
+            summary.residuals.extend(point_plane_height(r.bottoms, r.info['denorm']).tolist())
+    summary.elapsed = time.time() - t0
+    by_split = defaultdict(list)
+    for r in results:
+        by_split[r.split].append(r)
+    for split, n_listed in listed.items():
+        summary.add_split(split, by_split[split], n_listed)
+        data_list = [r.info for r in by_split[split] if r.info is not None]
+        path = osp.join(out, f'{file_prefix}_infos_{split}.pkl')
+        write_info_file(path, data_list, classes, dataset, version, split, extra_meta)
+        log(f'[create_data] wrote {path} ({len(data_list)} frames)')
+    summary.write(osp.join(out, f'{file_prefix}_convert_summary.json'))
+    log(summary.format())
+    return summary

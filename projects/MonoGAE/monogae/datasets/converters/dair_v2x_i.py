@@ -31,10 +31,10 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from ..geometry import (lidar_boxes_to_camera, make_transform, nearest_rotation, pad_cam2img,
-                        plane_from_extrinsic, point_plane_height)
+                        plane_from_extrinsic)
 from .common import (ConversionError, FrameResult, SkipFrame, Summary, as_float, build_instance,
-                     check_box, check_box2d, consistency_ious, image_size, load_json, matrix4,
-                     run_frames, write_info_file)
+                     check_box, check_box2d, finish_conversion, finish_frame, image_size,
+                     load_json, run_frames)
 
 DATASET = 'dair_v2x_i'
 CLASSES = ('Car', 'Pedestrian', 'Cyclist')
@@ -188,20 +188,9 @@ def convert_frame(task) -> FrameResult:
         boxes2d.append(box2d)
         names.append(cls)
 
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    plain, aligned = consistency_ious(boxes, np.asarray(boxes2d).reshape(-1, 4), cam2img, (w, h), plane)
-    res.ious = list(zip(names, plain.tolist(), aligned.tolist()))
-    res.bottoms = boxes[:, :3].copy()
     sample_idx = int(fid) if fid.isdigit() else fid
-    res.info = dict(
-        sample_idx=sample_idx,
-        frame_id=fid,
-        images=dict(CAM2=dict(img_path=osp.relpath(img_path, out), height=h, width=w,
-                              cam2img=matrix4(cam2img), lidar2cam=matrix4(make_transform(r, t)))),
-        denorm=[float(v) for v in plane],
-        instances=instances,
-    )
-    return res
+    return finish_frame(res, instances, boxes, boxes2d, names, cam2img, (w, h), plane, sample_idx,
+                        osp.relpath(img_path, out), make_transform(r, t))
 
 
 def _load_split_file(path: str) -> Dict[str, List[str]]:
@@ -314,20 +303,5 @@ def convert_dair_v2x_i(root: str, out: Optional[str] = None, split_file: Optiona
     results = run_frames(convert_frame, tasks, workers, desc='DAIR-V2X-I')
     if ground == 'fit':
         _fit_planes(results, summary)
-    for r in results:
-        if r.info is not None and r.labelled and len(r.bottoms):
-            summary.residuals.extend(point_plane_height(r.bottoms, r.info['denorm']).tolist())
-    summary.elapsed = time.time() - t0
-    by_split = defaultdict(list)
-    for r in results:
-        by_split[r.split].append(r)
-    for split in split_ids:
-        summary.add_split(split, by_split[split], listed[split])
-        data_list = [r.info for r in by_split[split] if r.info is not None]
-        path = osp.join(out, f'{DATASET}_infos_{split}.pkl')
-        write_info_file(path, data_list, CLASSES, 'DAIR-V2X-I', 'single-infrastructure-side',
-                        split, dict(ground=ground))
-        log(f'[create_data] wrote {path} ({len(data_list)} frames)')
-    summary.write(osp.join(out, f'{DATASET}_convert_summary.json'))
-    log(summary.format())
-    return summary
+    return finish_conversion(results, summary, t0, out, DATASET, listed, CLASSES, 'DAIR-V2X-I',
+                             'single-infrastructure-side', dict(ground=ground), log)

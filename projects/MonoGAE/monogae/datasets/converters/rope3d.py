@@ -20,15 +20,13 @@ import os
 import os.path as osp
 import re
 import time
-from collections import defaultdict
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..geometry import normalize_plane, pad_cam2img, point_plane_height
+from ..geometry import normalize_plane, pad_cam2img
 from .common import (ConversionError, FrameResult, SkipFrame, Summary, build_instance, check_box,
-                     check_box2d, consistency_ious, image_size, matrix4, run_frames,
-                     write_info_file)
+                     check_box2d, finish_conversion, finish_frame, image_size, run_frames)
 
 DATASET = 'rope3d'
 CLASSES = ('Car', 'Big_Vehicle', 'Pedestrian', 'Cyclist')
@@ -140,20 +138,8 @@ def convert_frame(task) -> FrameResult:
         boxes2d.append(box2d)
         names.append(cls)
 
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    plain, aligned = consistency_ious(boxes, np.asarray(boxes2d).reshape(-1, 4), cam2img, (w, h), plane)
-    res.ious = list(zip(names, plain.tolist(), aligned.tolist()))
-    res.bottoms = boxes[:, :3].copy()
-    res.info = dict(
-        sample_idx=sample_idx,
-        frame_id=fid,
-        images=dict(CAM2=dict(img_path=osp.relpath(osp.join(root, image_rel), out), height=h,
-                              width=w, cam2img=matrix4(cam2img),
-                              lidar2cam=matrix4(np.eye(4)))),
-        denorm=[float(v) for v in plane],
-        instances=instances,
-    )
-    return res
+    return finish_frame(res, instances, boxes, boxes2d, names, cam2img, (w, h), plane, sample_idx,
+                        osp.relpath(osp.join(root, image_rel), out), np.eye(4))
 
 
 def _is_float(s: str) -> bool:
@@ -222,19 +208,6 @@ def convert_rope3d(root: str, out: Optional[str] = None, workers: int = 4,
         raise ConversionError(f'no frames listed under {root} for splits {splits}')
     t0 = time.time()
     results = run_frames(convert_frame, tasks, workers, desc='Rope3D')
-    for r in results:
-        if r.info is not None and len(r.bottoms):
-            summary.residuals.extend(point_plane_height(r.bottoms, r.info['denorm']).tolist())
-    summary.elapsed = time.time() - t0
-    by_split = defaultdict(list)
-    for r in results:
-        by_split[r.split].append(r)
-    for split in listed:
-        summary.add_split(split, by_split[split], listed[split])
-        data_list = [r.info for r in by_split[split] if r.info is not None]
-        path = osp.join(out, f'{DATASET}_infos_{split}.pkl')
-        write_info_file(path, data_list, CLASSES, 'Rope3D', 'v1', split, dict(ground='denorm'))
-        log(f'[create_data] wrote {path} ({len(data_list)} frames)')
-    summary.write(osp.join(out, f'{DATASET}_convert_summary.json'))
-    log(summary.format())
-    return summary
+    # (every Rope3D frame is labelled: FrameResult.labelled stays True)
+    return finish_conversion(results, summary, t0, out, DATASET, listed, CLASSES, 'Rope3D', 'v1',
+                             dict(ground='denorm'), log)
