@@ -303,3 +303,35 @@ def test_kernel_works_in_forked_child():
     p.join(60)
     assert p.exitcode == 0
     assert q.get(timeout=5) < 1e-5
+
+
+def test_openmp_build_runs_on_torchs_runtime_and_matches_the_pool(monkeypatch):
+    """The OpenMP entry points share torch's libgomp (no second runtime loaded) and give
+    the same forward and gradients, bit for bit, as the thread-pool path."""
+    lib = _ext_loader.load_kernel()
+    if lib is None or not _ext_loader.kernel_uses_openmp(lib):
+        pytest.skip('kernel not built with OpenMP here')
+    gomp = [p for p in _ext_loader.loaded_openmp_runtimes()
+            if os.path.basename(p).startswith('libgomp.so')]
+    torch_lib = os.path.realpath(os.path.join(os.path.dirname(torch.__file__), 'lib'))
+    assert all(os.path.realpath(os.path.dirname(p)) == torch_lib for p in gomp), gomp
+
+    def run():
+        value, shapes, starts, loc, attn, _ = make_inputs(SHAPES, bs=2, nq=50, seed=23)
+        for t in (value, loc, attn):
+            t.requires_grad_(True)
+        out = ms_deform_attn_cpu(value, shapes, starts, loc, attn)
+        out.backward(torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape) % 7)
+        return out.detach(), value.grad, loc.grad, attn.grad
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        monkeypatch.setenv('MONOGAE_MSDA_OPENMP', '1')
+        a = run()
+        monkeypatch.setenv('MONOGAE_MSDA_OPENMP', '0')
+        b = run()
+    finally:
+        torch.set_num_threads(old)
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)

@@ -38,17 +38,20 @@ import torch
 logger = logging.getLogger(__name__)
 
 _SRC = Path(__file__).with_name('csrc') / 'msda_cpu.cpp'
-_ABI_VERSION = 2
+_ABI_VERSION = 3
 _BASE_FLAGS = ['-O3', '-std=c++17', '-shared', '-fPIC', '-fno-math-errno',
                # keep a*b+c as two roundings, like ATen's vectorised grid_sample
                '-ffp-contract=off']
 _ARCH_FLAGS = ['-march=native']
+# the kernel's threads come from torch's own OpenMP runtime (see csrc/msda_cpu.cpp)
+_OMP_FLAGS = ['-fopenmp']
 
 _lock = threading.Lock()
 _lib: Optional[ctypes.CDLL] = None
 _tried = False
 _error: Optional[str] = None
 _lib_path: Optional[Path] = None
+_load_pid = -1  # process that loaded the kernel (its OpenMP team is usable there only)
 
 
 def _cache_dir() -> Path:
@@ -117,6 +120,13 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.monogae_msda_abi_version.restype = ctypes.c_int
     if lib.monogae_msda_abi_version() != _ABI_VERSION:
         raise OSError('kernel ABI version mismatch')
+    lib.monogae_msda_openmp.restype = ctypes.c_int
+    if lib.monogae_msda_openmp():
+        for sfx in ('f32', 'f64'):
+            getattr(lib, f'monogae_msda_forward_omp_{sfx}').argtypes = [ptr] * 6 + [i64] * 9
+            getattr(lib, f'monogae_msda_forward_omp_{sfx}').restype = None
+            getattr(lib, f'monogae_msda_backward_omp_{sfx}').argtypes = [ptr] * 9 + [i64] * 9
+            getattr(lib, f'monogae_msda_backward_omp_{sfx}').restype = None
 
 
 def _try_load(path: Path) -> Optional[ctypes.CDLL]:
@@ -144,7 +154,8 @@ def _build_and_load() -> Optional[ctypes.CDLL]:
     src = _SRC.read_bytes()
     cxx_version = _compiler_version(cxx)
     errors = []
-    for flags in (_BASE_FLAGS + _ARCH_FLAGS, _BASE_FLAGS):
+    for flags in (_BASE_FLAGS + _OMP_FLAGS + _ARCH_FLAGS, _BASE_FLAGS + _ARCH_FLAGS,
+                  _BASE_FLAGS):
         key = hashlib.sha256(b'\0'.join([
             src, ' '.join(flags).encode(), cxx.encode(), cxx_version.encode(),
             _cpu_signature().encode(), str(_ABI_VERSION).encode()])).hexdigest()[:16]
@@ -174,12 +185,13 @@ def _build_and_load() -> Optional[ctypes.CDLL]:
 
 def load_kernel() -> Optional[ctypes.CDLL]:
     """The compiled kernel library (built on first use), or None if unavailable."""
-    global _lib, _tried
+    global _lib, _tried, _load_pid
     if _tried:
         return _lib
     with _lock:
         if not _tried:
             _lib = _build_and_load()
+            _load_pid = os.getpid()
             _tried = True
             if _lib is None:
                 logger.warning('monogae.ops: compiled CPU deformable-attention kernel '
@@ -244,3 +256,40 @@ def parallel_for(fn: Callable[[int, int], None], total: int,
     fn(*ranges[0])
     for f in futures:
         f.result()
+
+
+def kernel_uses_openmp(lib: Optional[ctypes.CDLL] = None) -> bool:
+    """Whether the loaded kernel was built with OpenMP (threads from torch's team)."""
+    lib = lib if lib is not None else load_kernel()
+    return bool(lib is not None and lib.monogae_msda_openmp())
+
+
+def loaded_openmp_runtimes() -> List[str]:
+    """Paths of the OpenMP runtimes mapped into this process (Linux; else [])."""
+    try:
+        with open('/proc/self/maps') as f:
+            paths = {line.split()[-1] for line in f if 'libgomp' in line or 'libomp' in line
+                     or 'libiomp' in line}
+    except OSError:
+        return []
+    return sorted(p for p in paths if p.startswith('/'))
+
+
+def run_kernel(lib: ctypes.CDLL, name: str, sfx: str, args: Sequence, total: int) -> None:
+    """Run kernel ``name`` (``forward``/``backward``) of dtype ``sfx`` over ``[0, total)``.
+
+    With an OpenMP build, one call into ``monogae_msda_{name}_omp_{sfx}``: the ranges
+    run on torch's OpenMP team (``torch.get_num_threads()`` threads, as for any ATen
+    op). Otherwise, and in a process forked after the kernel was loaded (GNU OpenMP
+    hangs in a child whose parent had a thread team), or with
+    ``MONOGAE_MSDA_OPENMP=0``, the range entry point on :func:`parallel_for`'s thread
+    pool.
+    """
+    if total <= 0:
+        return
+    if kernel_uses_openmp(lib) and os.getpid() == _load_pid and \
+            os.environ.get('MONOGAE_MSDA_OPENMP', '1') not in ('0', 'false', 'no'):
+        getattr(lib, f'monogae_msda_{name}_omp_{sfx}')(*args, total)
+        return
+    fn = getattr(lib, f'monogae_msda_{name}_{sfx}')
+    parallel_for(lambda b, e: fn(*args, b, e), total)

@@ -207,11 +207,10 @@ class _ExtMSDAFunction(Function):
         value, loc, attn = value.contiguous(), loc.contiguous(), attn.contiguous()
         out = value.new_empty((bs, nq, nh, hd))
         sfx = 'f32' if value.dtype == torch.float32 else 'f64'
-        fwd = getattr(lib, f'monogae_msda_forward_{sfx}')
         flags = int(grid_sample_uses_fma())
         args = (value.data_ptr(), shapes.data_ptr(), starts.data_ptr(), loc.data_ptr(),
                 attn.data_ptr(), out.data_ptr(), bs, nk, nh, hd, nq, nl, npt, flags)
-        _ext_loader.parallel_for(lambda b, e: fwd(*args, b, e), bs * nq)
+        _ext_loader.run_kernel(lib, 'forward', sfx, args, bs * nq)
         ctx.save_for_backward(value, shapes, starts, loc, attn)
         return out.view(bs, nq, nh * hd)
 
@@ -229,11 +228,10 @@ class _ExtMSDAFunction(Function):
             grad_out = grad_out.contiguous().to(value.dtype)
             lib = _ext_loader.load_kernel()
             sfx = 'f32' if value.dtype == torch.float32 else 'f64'
-            bwd = getattr(lib, f'monogae_msda_backward_{sfx}')
             args = (value.data_ptr(), shapes.data_ptr(), starts.data_ptr(), loc.data_ptr(),
                     attn.data_ptr(), grad_out.data_ptr(), _ptr(grad_value), _ptr(grad_loc),
                     _ptr(grad_attn), bs, nk, nh, hd, nq, nl, npt, int(grid_sample_uses_fma()))
-            _ext_loader.parallel_for(lambda b, e: bwd(*args, b, e), bs * nh)
+            _ext_loader.run_kernel(lib, 'backward', sfx, args, bs * nh)
         return grad_value, None, None, grad_loc, grad_attn
 
 

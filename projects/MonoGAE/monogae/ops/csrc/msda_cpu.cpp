@@ -21,9 +21,18 @@
 //   output             (B, Q, Hh, D)
 //
 // Non-finite sampling locations contribute nothing (and get zero gradient).
+//
+// Threads: built with -fopenmp, the *_omp entry points split [0, total) over one
+// OpenMP parallel region.  The library then links libgomp.so.1, which resolves to
+// the copy torch has already loaded, so the kernel runs on torch's own OpenMP team:
+// no second pool competing with torch's (spin-waiting) workers for the cores.
+// Without OpenMP, Python calls the range entry points from a small thread pool.
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 
 namespace {
 
@@ -230,7 +239,7 @@ void backward_range(const T* __restrict value, const int64_t* shapes, const int6
 
 extern "C" {
 
-int monogae_msda_abi_version() { return 2; }
+int monogae_msda_abi_version() { return 3; }
 
 #define MONOGAE_MSDA_EXPORT(SUFFIX, T)                                                      \
   void monogae_msda_forward_##SUFFIX(const T* value, const int64_t* shapes,                 \
@@ -261,5 +270,42 @@ int monogae_msda_abi_version() { return 2; }
 
 MONOGAE_MSDA_EXPORT(f32, float)
 MONOGAE_MSDA_EXPORT(f64, double)
+
+#ifdef _OPENMP
+int monogae_msda_openmp() { return 1; }
+
+// [0, total) split into one contiguous range per thread of the OpenMP team.
+#define MONOGAE_MSDA_OMP_RANGES(CALL)                                               \
+  _Pragma("omp parallel") {                                                         \
+    const int64_t n_ = omp_get_num_threads(), t_ = omp_get_thread_num();           \
+    const int64_t begin = total * t_ / n_, end = total * (t_ + 1) / n_;            \
+    if (end > begin) CALL;                                                          \
+  }
+
+#define MONOGAE_MSDA_EXPORT_OMP(SUFFIX, T)                                                  \
+  void monogae_msda_forward_omp_##SUFFIX(const T* value, const int64_t* shapes,             \
+                                         const int64_t* starts, const T* loc,               \
+                                         const T* attn, T* out, int64_t B, int64_t K,       \
+                                         int64_t Hh, int64_t D, int64_t Q, int64_t L,       \
+                                         int64_t P, int64_t flags, int64_t total) {         \
+    MONOGAE_MSDA_OMP_RANGES(monogae_msda_forward_##SUFFIX(                                  \
+        value, shapes, starts, loc, attn, out, B, K, Hh, D, Q, L, P, flags, begin, end))    \
+  }                                                                                         \
+  void monogae_msda_backward_omp_##SUFFIX(const T* value, const int64_t* shapes,            \
+                                          const int64_t* starts, const T* loc,              \
+                                          const T* attn, const T* grad_out, T* grad_value,  \
+                                          T* grad_loc, T* grad_attn, int64_t B, int64_t K,  \
+                                          int64_t Hh, int64_t D, int64_t Q, int64_t L,      \
+                                          int64_t P, int64_t flags, int64_t total) {        \
+    MONOGAE_MSDA_OMP_RANGES(monogae_msda_backward_##SUFFIX(                                 \
+        value, shapes, starts, loc, attn, grad_out, grad_value, grad_loc, grad_attn, B, K,  \
+        Hh, D, Q, L, P, flags, begin, end))                                                 \
+  }
+
+MONOGAE_MSDA_EXPORT_OMP(f32, float)
+MONOGAE_MSDA_EXPORT_OMP(f64, double)
+#else
+int monogae_msda_openmp() { return 0; }
+#endif
 
 }  // extern "C"
