@@ -224,6 +224,46 @@ def test_efficient_attention_matches_mmcv_multihead_attention():
     assert ours.last_attn_weights is None  # self/visual attentions keep no weights
 
 
+@pytest.mark.parametrize('need_weights', [False, True])
+def test_efficient_attention_equals_its_torch_module_values_weights_and_grads(need_weights):
+    """The batch-first path computes exactly what ``self.attn`` (nn.MultiheadAttention)
+    computes: outputs, per-head weights and parameter gradients."""
+    torch.manual_seed(0)
+    ours = MODELS.build(dict(type='EfficientMultiheadAttention', embed_dims=C, num_heads=4,
+                             keep_attn_weights=need_weights))
+    q, k = torch.randn(2, 5, C), torch.randn(2, 9, C)
+    mask = torch.zeros(2, 9, dtype=torch.bool)
+    mask[1, 3:] = True
+    out = ours(q, k, k, key_padding_mask=mask)
+    out.square().sum().backward()
+    grads = [p.grad.clone() for p in ours.parameters()]
+    ours.zero_grad()
+    ref, ref_w = ours.attn(q, k, k, key_padding_mask=mask, need_weights=need_weights,
+                           average_attn_weights=False)
+    (q + ref).square().sum().backward()
+    assert torch.allclose(out, q + ref, atol=1e-5)
+    for g, p in zip(grads, ours.parameters()):
+        assert torch.allclose(g, p.grad, atol=1e-4, rtol=1e-4)
+    if need_weights:
+        assert torch.allclose(ours.last_attn_weights, ref_w, atol=1e-6)
+        assert float(ours.last_attn_weights[1, ..., 3:].abs().max()) == 0.0
+    else:
+        assert ours.last_attn_weights is None
+
+
+def test_efficient_attention_under_cpu_bf16_autocast_follows_fp32():
+    torch.manual_seed(0)
+    attn = MODELS.build(dict(type='EfficientMultiheadAttention', embed_dims=C,
+                             num_heads=4)).eval()
+    q = torch.randn(1, 40, C)
+    with torch.inference_mode():
+        ref = attn(q, query_pos=torch.zeros_like(q))
+        with torch.autocast('cpu', dtype=torch.bfloat16):
+            low = attn(q, query_pos=torch.zeros_like(q))
+    assert low.shape == ref.shape and not torch.equal(low, ref)  # bf16 did run
+    assert torch.allclose(low.float(), ref, atol=5e-2, rtol=5e-2)
+
+
 def test_ground_targets_of_smaller_images_are_padded_and_masked():
     gm = _ground_module()
     samples = make_fake_batch(1, (128, 224))['data_samples'] + \

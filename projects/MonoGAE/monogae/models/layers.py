@@ -11,6 +11,7 @@ import copy
 from typing import List, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from mmcv.cnn import build_norm_layer
 from mmcv.cnn.bricks.transformer import FFN
 from mmdet.models.layers.transformer import (DeformableDetrTransformerEncoder,
@@ -123,10 +124,49 @@ class EfficientMultiheadAttention(BaseModule):
             value = key
         q = query if query_pos is None else query + query_pos
         k = key if key_pos is None else key + key_pos
-        out, weights = self.attn(q, k, value, key_padding_mask=key_padding_mask,
-                                 need_weights=keep, average_attn_weights=False)
+        out, weights = self._attend(q, k, value, key_padding_mask, keep)
         self.last_attn_weights = weights.detach() if keep else None
         return query + self.proj_drop(out)
+
+    def _attend(self, q: Tensor, k: Tensor, v: Tensor, key_padding_mask: Optional[Tensor],
+                need_weights: bool) -> Tuple[Tensor, Optional[Tensor]]:
+        """Attention with ``self.attn``'s parameters, computed batch-first throughout.
+
+        Same result as ``self.attn(q, k, v, ...)`` (checked in the tests), without its
+        (L, B, C) transposes: under CPU bf16 autocast a projection of such a
+        non-contiguous input is executed as a batched matmul over an expanded copy of
+        the weight (an (L, C, C) tensor), ~10x slower than the projection itself.
+
+        Returns the output (B, Q, C) and, if ``need_weights``, the per-head attention
+        weights (B, heads, Q, K) (else None).
+        """
+        attn = self.attn
+        b, nq, c = q.shape
+        nk = k.shape[1]
+        h = self.num_heads
+        w_q, w_k, w_v = attn.in_proj_weight.chunk(3)
+        b_q, b_k, b_v = attn.in_proj_bias.chunk(3)
+        qh = F.linear(q, w_q, b_q).view(b, nq, h, c // h).transpose(1, 2)
+        kh = F.linear(k, w_k, b_k).view(b, nk, h, c // h).transpose(1, 2)
+        vh = F.linear(v, w_v, b_v).view(b, nk, h, c // h).transpose(1, 2)
+        keep_mask = None  # True = attend (the inverse of key_padding_mask)
+        if key_padding_mask is not None:
+            keep_mask = ~key_padding_mask.to(torch.bool).view(b, 1, 1, nk)
+        drop = attn.dropout if self.training else 0.0
+        weights = None
+        if need_weights:
+            logits = torch.matmul(qh, kh.transpose(-2, -1)) * (c // h) ** -0.5
+            if keep_mask is not None:
+                logits = logits.masked_fill(~keep_mask, float('-inf'))
+            weights = logits.softmax(-1)
+            if drop > 0:
+                weights = F.dropout(weights, p=drop)
+            out = torch.matmul(weights, vh)
+        else:
+            out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=keep_mask,
+                                                 dropout_p=drop)
+        out = out.transpose(1, 2).reshape(b, nq, c)
+        return attn.out_proj(out), weights
 
 
 @MODELS.register_module()
