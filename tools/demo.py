@@ -183,7 +183,7 @@ def main(argv=None):
                    num_pictures=len(pictures))
     with open(osp.join(wd, 'summary.json'), 'w') as f:
         json.dump(summary, f, indent=2, default=float)
-    print('\n===== results (synthetic val split) =====')
+    print(f'\n===== results (synthetic {args.eval_split} split) =====')
     print(results_table({k.split('/', 1)[-1] if k.startswith('Roadside/') else k: val
                          for k, val in metrics.items()}))
     if curve:
