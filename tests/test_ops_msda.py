@@ -335,3 +335,29 @@ def test_openmp_build_runs_on_torchs_runtime_and_matches_the_pool(monkeypatch):
         torch.set_num_threads(old)
     for x, y in zip(a, b):
         assert torch.equal(x, y)
+
+
+def test_run_kernel_takes_the_pool_by_default_and_openmp_only_when_asked(monkeypatch):
+    """Default: the range entry point on the thread pool (measured faster with the tools'
+    passive OpenMP waiting); ``MONOGAE_MSDA_OPENMP=1`` selects the OpenMP entry point."""
+    calls = []
+
+    class FakeLib:
+        def monogae_msda_openmp(self):
+            return 1
+
+        def monogae_msda_forward_f32(self, *args):
+            calls.append(('pool', args[-2:]))
+
+        def monogae_msda_forward_omp_f32(self, *args):
+            calls.append(('omp', args[-1]))
+
+    monkeypatch.setattr(_ext_loader, '_load_pid', os.getpid())
+    monkeypatch.delenv('MONOGAE_MSDA_OPENMP', raising=False)
+    _ext_loader.run_kernel(FakeLib(), 'forward', 'f32', ('a',), 10)
+    assert calls and all(kind == 'pool' for kind, _ in calls)
+    assert sorted(r for _, r in calls)[0][0] == 0 and max(e for _, (b, e) in calls) == 10
+    calls.clear()
+    monkeypatch.setenv('MONOGAE_MSDA_OPENMP', '1')
+    _ext_loader.run_kernel(FakeLib(), 'forward', 'f32', ('a',), 10)
+    assert calls == [('omp', 10)]

@@ -278,17 +278,19 @@ def loaded_openmp_runtimes() -> List[str]:
 def run_kernel(lib: ctypes.CDLL, name: str, sfx: str, args: Sequence, total: int) -> None:
     """Run kernel ``name`` (``forward``/``backward``) of dtype ``sfx`` over ``[0, total)``.
 
-    With an OpenMP build, one call into ``monogae_msda_{name}_omp_{sfx}``: the ranges
-    run on torch's OpenMP team (``torch.get_num_threads()`` threads, as for any ATen
-    op). Otherwise, and in a process forked after the kernel was loaded (GNU OpenMP
-    hangs in a child whose parent had a thread team), or with
-    ``MONOGAE_MSDA_OPENMP=0``, the range entry point on :func:`parallel_for`'s thread
-    pool.
+    By default the range entry point on :func:`parallel_for`'s thread pool. With
+    ``MONOGAE_MSDA_OPENMP=1`` and an OpenMP build, one call into
+    ``monogae_msda_{name}_omp_{sfx}`` instead: the ranges run on torch's OpenMP team
+    (``torch.get_num_threads()`` threads, as for any ATen op); never in a process
+    forked after the kernel was loaded (GNU OpenMP hangs in a child whose parent had a
+    thread team). Measured with the tools' ``OMP_WAIT_POLICY=PASSIVE`` (2 threads,
+    docs/performance.md): the pool was 3-10 % faster, so it stays the default; the
+    OpenMP path wins only with ``OMP_WAIT_POLICY=ACTIVE`` on an otherwise idle machine.
     """
     if total <= 0:
         return
     if kernel_uses_openmp(lib) and os.getpid() == _load_pid and \
-            os.environ.get('MONOGAE_MSDA_OPENMP', '1') not in ('0', 'false', 'no'):
+            os.environ.get('MONOGAE_MSDA_OPENMP', '0') in ('1', 'true', 'yes'):
         getattr(lib, f'monogae_msda_{name}_omp_{sfx}')(*args, total)
         return
     fn = getattr(lib, f'monogae_msda_{name}_{sfx}')
