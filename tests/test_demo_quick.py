@@ -28,3 +28,6 @@ def test_demo_quick_end_to_end(tmp_path):
     kinds = {f.rsplit('_', 1)[-1] for f in pngs}
     assert {'boxes.png', 'bev.png', 'ground.png', 'attention.png'} <= kinds, kinds
     assert 'AP3D|R40' in proc.stdout and 'summary' in proc.stdout
+    assert 'results (synthetic val split)' in proc.stdout
+    assert summary['settings']['eval_split'] == 'val' and summary['settings']['epochs'] == 1
+    assert summary['settings']['flip'] is True

@@ -174,7 +174,10 @@ def main(argv=None):
     with open(metrics_json) as f:
         metrics = json.load(f)
     pictures = sorted(glob.glob(osp.join(vis_dir, '**', '*.png'), recursive=True))
-    summary = dict(variant='quick' if args.quick else 'default', settings=v,
+    settings = dict(v, val_interval=args.val_interval or v['val_interval'],
+                    eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
+                    seed=args.seed, config=args.config)
+    summary = dict(variant='quick' if args.quick else 'default', settings=settings,
                    metrics=metrics, ap_during_training=curve, stage_seconds=st.times,
                    total_seconds=round(time.time() - t_start, 1),
                    paths=dict(work_dir=wd, raw_data=raw, info_files=data,
