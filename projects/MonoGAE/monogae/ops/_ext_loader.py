@@ -43,7 +43,8 @@ _BASE_FLAGS = ['-O3', '-std=c++17', '-shared', '-fPIC', '-fno-math-errno',
                # keep a*b+c as two roundings, like ATen's vectorised grid_sample
                '-ffp-contract=off']
 _ARCH_FLAGS = ['-march=native']
-# the kernel's threads come from torch's own OpenMP runtime (see csrc/msda_cpu.cpp)
+# the *_omp entry points take their threads from torch's own OpenMP runtime (see
+# csrc/msda_cpu.cpp); run_kernel uses them only with MONOGAE_MSDA_OPENMP=1
 _OMP_FLAGS = ['-fopenmp']
 
 _lock = threading.Lock()

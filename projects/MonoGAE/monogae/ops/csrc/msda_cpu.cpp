@@ -26,7 +26,9 @@
 // OpenMP parallel region.  The library then links libgomp.so.1, which resolves to
 // the copy torch has already loaded, so the kernel runs on torch's own OpenMP team:
 // no second pool competing with torch's (spin-waiting) workers for the cores.
-// Without OpenMP, Python calls the range entry points from a small thread pool.
+// Python uses them only when asked (MONOGAE_MSDA_OPENMP=1); by default, and without
+// OpenMP, it calls the range entry points from a small thread pool, which measured
+// faster with the passive OpenMP waiting the tools set (see _ext_loader.run_kernel).
 #include <cmath>
 #include <cstdint>
 #include <cstring>
