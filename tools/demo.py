@@ -151,8 +151,13 @@ def main(argv=None):
                        '--split-file', split, '--workers', str(args.workers)])
     data_opts = data_root_options(data, eval_split=args.eval_split)
     e = v['epochs']
+    # the effective settings, used for the run and recorded in summary.json
+    # (a validation interval beyond the last epoch: no validation during training)
+    v['val_interval'] = args.val_interval or v['val_interval'] or e + 1
+    settings = dict(v, eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
+                    seed=args.seed, config=args.config)
     opts = data_opts + [f'train_cfg.max_epochs={e}',
-                        f'train_cfg.val_interval={args.val_interval or v["val_interval"] or e + 1}',
+                        f'train_cfg.val_interval={v["val_interval"]}',
                         f'train_dataloader.num_workers={args.workers}',
                         # the schedule's decay scaled to the run's length
                         f'param_scheduler.0.end={e}',
@@ -174,9 +179,6 @@ def main(argv=None):
     with open(metrics_json) as f:
         metrics = json.load(f)
     pictures = sorted(glob.glob(osp.join(vis_dir, '**', '*.png'), recursive=True))
-    settings = dict(v, val_interval=args.val_interval or v['val_interval'],
-                    eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
-                    seed=args.seed, config=args.config)
     summary = dict(variant='quick' if args.quick else 'default', settings=settings,
                    metrics=metrics, ap_during_training=curve, stage_seconds=st.times,
                    total_seconds=round(time.time() - t_start, 1),

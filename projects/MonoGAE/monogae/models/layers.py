@@ -149,21 +149,22 @@ class EfficientMultiheadAttention(BaseModule):
         qh = F.linear(q, w_q, b_q).view(b, nq, h, c // h).transpose(1, 2)
         kh = F.linear(k, w_k, b_k).view(b, nk, h, c // h).transpose(1, 2)
         vh = F.linear(v, w_v, b_v).view(b, nk, h, c // h).transpose(1, 2)
-        keep_mask = None  # True = attend (the inverse of key_padding_mask)
-        if key_padding_mask is not None:
-            keep_mask = ~key_padding_mask.to(torch.bool).view(b, 1, 1, nk)
+        pad = None if key_padding_mask is None else \
+            key_padding_mask.to(torch.bool).view(b, 1, 1, nk)  # True = ignore
         drop = attn.dropout if self.training else 0.0
         weights = None
         if need_weights:
             logits = torch.matmul(qh, kh.transpose(-2, -1)) * (c // h) ** -0.5
-            if keep_mask is not None:
-                logits = logits.masked_fill(~keep_mask, float('-inf'))
+            if pad is not None:
+                logits = logits.masked_fill(pad, float('-inf'))
             weights = logits.softmax(-1)
             if drop > 0:
                 weights = F.dropout(weights, p=drop)
             out = torch.matmul(weights, vh)
         else:
-            out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=keep_mask,
+            # SDPA's boolean mask is True where attention is allowed
+            out = F.scaled_dot_product_attention(qh, kh, vh,
+                                                 attn_mask=None if pad is None else ~pad,
                                                  dropout_p=drop)
         out = out.transpose(1, 2).reshape(b, nq, c)
         return attn.out_proj(out), weights
