@@ -12,8 +12,15 @@ _base_ = [
 custom_imports = dict(imports=['monogae'], allow_failed_imports=False)
 
 class_names = ['Car', 'Pedestrian', 'Cyclist']
-model = dict(bbox_head=dict(num_classes=len(class_names), class_names=class_names,
-                            depth_bias_init=40.0))
+model = dict(
+    bbox_head=dict(num_classes=len(class_names), class_names=class_names,
+                   depth_bias_init=40.0),
+    # dense supervision of the encoder's stride-8 tokens + top-k query selection
+    # (docs/learning.md: the decisive change for short schedules)
+    proposal_head=dict(type='DenseProposalHead', level=0, reg_radius=1,
+                       depth_bias_init=40.0),
+    # the plane map is a residual on the frame's calibrated plane (denorm)
+    ground_prior='denorm')
 train_dataloader = dict(batch_size=8)
 
 # short CPU schedule: higher lr, 60 epochs, decay at 40 and 52

@@ -51,6 +51,8 @@ def parse_args(argv=None):
     p.add_argument('--lr', type=float, default=None, help='override the learning rate')
     p.add_argument('--val-interval', type=int, default=None,
                    help='also validate every N epochs (AP against training length)')
+    p.add_argument('--cfg-options', nargs='+', default=[],
+                   help='extra config overrides (key=value) for training and evaluation')
     return p.parse_args(argv)
 
 
@@ -68,22 +70,71 @@ def data_root_options(data_root, ann_prefix='dair_v2x_i_infos', eval_split='val'
     return opts
 
 
-def ap_curve(train_dir):
-    """AP3D|R40 (moderate) of the validations during training, from mmengine's scalars."""
-    rows = []
+def _scalars(train_dir):
+    """mmengine's ``scalars.json`` records of a training run (all log folders, in order)."""
+    recs = []
     for path in sorted(glob.glob(osp.join(train_dir, '*', 'vis_data', 'scalars.json'))):
         with open(path) as f:
             for line in f:
                 try:
-                    rec = json.loads(line)
+                    recs.append(json.loads(line))
                 except json.JSONDecodeError:
                     continue
-                keys = [k for k in rec if 'AP3D_R40_moderate' in k]
-                if keys:
-                    row = {'epoch': rec.get('step')}
-                    row.update({k.split('/', 1)[-1]: rec[k] for k in keys})
-                    rows.append(row)
+    return recs
+
+
+def learning_curve(train_dir, iters_per_epoch):
+    """Held-out AP of each validation during training against training length.
+
+    One row per validation: ``epoch``, ``iteration`` (= epoch x iterations per epoch),
+    ``train_seconds`` (training time up to that epoch, validation excluded: the sum of
+    the logged mean step times x the iterations they cover) and every
+    ``.../AP3D_R40_moderate@`` / ``AP2D_R40_moderate@`` metric (class/metric keys).
+    """
+    rows, seconds, last_iter = [], 0.0, 0
+    for rec in _scalars(train_dir):
+        keys = [k for k in rec if '_R40_moderate@' in k and
+                ('AP3D' in k or 'AP2D' in k)]
+        if keys:
+            epoch = int(rec.get('step'))
+            row = dict(epoch=epoch, iteration=epoch * iters_per_epoch,
+                       train_seconds=round(seconds, 1))
+            row.update({k.split('/', 1)[-1]: rec[k] for k in keys})
+            rows.append(row)
+        elif 'iter' in rec and 'time' in rec:
+            it = int(rec['iter'])
+            seconds += float(rec['time']) * max(0, it - last_iter)
+            last_iter = it
     return rows
+
+
+def plot_learning_curve(rows, out_png, cls='Car', iou='0.50', title=''):
+    """Two panels: AP3D and AP2D (R40 moderate) against iterations and against
+    training seconds.  Returns the path, or None without rows."""
+    if not rows:
+        return None
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, xkey, xlabel in ((axes[0], 'iteration', 'training iterations'),
+                             (axes[1], 'train_seconds', 'training seconds')):
+        xs = [0] + [r[xkey] for r in rows]
+        for kind, style in (('AP3D', 'o-'), ('AP2D', 's--')):
+            ys = [0.0] + [r.get(f'{cls}/{kind}_R40_moderate@{iou}', float('nan'))
+                          for r in rows]
+            ax.plot(xs, ys, style, label=f'{cls} {kind}|R40 moderate @{iou}')
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel('AP (held-out frames)')
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc='upper left', fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+    return out_png
 
 
 class Stages:
@@ -155,36 +206,44 @@ def main(argv=None):
     # (a validation interval beyond the last epoch: no validation during training)
     v['val_interval'] = args.val_interval or v['val_interval'] or e + 1
     settings = dict(v, eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
-                    seed=args.seed, config=args.config)
+                    seed=args.seed, config=args.config, cfg_options=args.cfg_options)
     opts = data_opts + [f'train_cfg.max_epochs={e}',
                         f'train_cfg.val_interval={v["val_interval"]}',
                         f'train_dataloader.num_workers={args.workers}',
                         # the schedule's decay scaled to the run's length
                         f'param_scheduler.0.end={e}',
                         f'param_scheduler.0.milestones=[{max(1, int(round(0.8 * e)))}]',
-                        f'default_hooks.checkpoint.interval={e}']
+                        f'default_hooks.checkpoint.interval={e}'] + args.cfg_options
     if args.no_flip:
         opts.append('train_dataloader.dataset.pipeline.3.flip_ratio=0.0')
     if args.lr is not None:
         opts.append(f'optim_wrapper.optimizer.lr={args.lr}')
     st.run('train', [py, 'tools/train.py', args.config, '--work-dir', train_dir,
                      '--seed', str(args.seed), '--cfg-options'] + opts)
-    curve = ap_curve(train_dir)
+    from mmengine.config import Config
+    batch = Config.fromfile(args.config).train_dataloader.batch_size
+    iters_per_epoch = -(-v['frames'] // batch)  # drop_last is off
+    curve = learning_curve(train_dir, iters_per_epoch)
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
         ckpt = f.read().strip()
     metrics_json = osp.join(test_dir, 'metrics.json')
     st.run('evaluate', [py, 'tools/test.py', args.config, ckpt, '--work-dir', test_dir,
                         '--show-dir', vis_dir, '--metrics-json', metrics_json,
-                        '--cfg-options'] + data_opts)
+                        '--cfg-options'] + data_opts + args.cfg_options)
     with open(metrics_json) as f:
         metrics = json.load(f)
+    curve_png = plot_learning_curve(
+        curve, osp.join(wd, 'learning_curve.png'),
+        title=f'synthetic {args.eval_split} split, {v["frames"]} training frames, '
+              f'seed {args.seed}')
     pictures = sorted(glob.glob(osp.join(vis_dir, '**', '*.png'), recursive=True))
     summary = dict(variant='quick' if args.quick else 'default', settings=settings,
-                   metrics=metrics, ap_during_training=curve, stage_seconds=st.times,
+                   metrics=metrics, learning_curve=curve, stage_seconds=st.times,
                    total_seconds=round(time.time() - t_start, 1),
                    paths=dict(work_dir=wd, raw_data=raw, info_files=data,
                               checkpoint=ckpt, train_log_dir=train_dir,
-                              test_dir=test_dir, pictures=vis_dir),
+                              test_dir=test_dir, pictures=vis_dir,
+                              learning_curve=curve_png),
                    num_pictures=len(pictures))
     with open(osp.join(wd, 'summary.json'), 'w') as f:
         json.dump(summary, f, indent=2, default=float)
@@ -192,8 +251,10 @@ def main(argv=None):
     print(results_table({k.split('/', 1)[-1] if k.startswith('Roadside/') else k: val
                          for k, val in metrics.items()}))
     if curve:
-        print('Car AP3D|R40 moderate during training: ' + ', '.join(
-            f'epoch {c["epoch"]}: {c.get("Car/AP3D_R40_moderate@0.50", float("nan")):.2f}'
+        print('Car AP3D / AP2D |R40 moderate during training: ' + ', '.join(
+            f'iter {c["iteration"]} ({c["train_seconds"]:.0f} s): '
+            f'{c.get("Car/AP3D_R40_moderate@0.50", float("nan")):.2f} / '
+            f'{c.get("Car/AP2D_R40_moderate@0.50", float("nan")):.2f}'
             for c in curve))
     print('stage times (s): ' + ', '.join(f'{k} {t}' for k, t in st.times.items()) +
           f'; total {summary["total_seconds"]} s')

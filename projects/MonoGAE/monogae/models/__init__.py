@@ -1,5 +1,6 @@
 """monogae.models: the MonoGAE detector and its components (registered in mmdet3d's
 ``MODELS``; ``Center2DL1Cost`` in ``TASK_UTILS``)."""
+from .dense_head import DenseProposalHead
 from .coder import (alpha_to_ry, angle_to_bin, bin_to_angle, boxes_to_original,
                     decode_boxes, depth_from_logit, depth_to_logit, encode_targets,
                     ry_to_alpha, wrap_angle)
@@ -12,7 +13,7 @@ from .losses import (Center2DL1Cost, GroundPlaneMapLoss, LaplacianDepthLoss,
                      MultiBinAngleLoss)
 
 __all__ = [
-    'MonoGAE', 'GroundFeatureModule', 'VisualEncoder', 'GroundEncoder', 'GroundGuidedDecoder',
+    'MonoGAE', 'DenseProposalHead', 'GroundFeatureModule', 'VisualEncoder', 'GroundEncoder', 'GroundGuidedDecoder',
     'GroundCrossAttention', 'EfficientMultiheadAttention', 'MonoGAEHead',
     'LaplacianDepthLoss', 'GroundPlaneMapLoss', 'MultiBinAngleLoss', 'Center2DL1Cost',
     'build_deformable_attention', 'encode_targets', 'decode_boxes', 'boxes_to_original',

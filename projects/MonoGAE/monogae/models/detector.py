@@ -91,6 +91,13 @@ class MonoGAE(Base3DDetector):
         num_feature_levels (int): neck levels used by the visual encoder (4).
         ground_level (int): index of the 1/16 level (the ground grid).
         with_box_refine (bool): iterative reference refinement.
+        proposal_head (dict, optional): ``DenseProposalHead``: dense supervision of
+            the encoder's tokens and top-k query selection (two-stage); None keeps
+            the learnable queries of the paper.
+        ground_prior (str, optional): ``'denorm'`` predicts the plane map as a
+            residual on the frame's calibrated plane (``metainfo['denorm']``, also
+            at test time: roadside cameras are calibrated); None starts from the
+            module's fixed offset.
     """
 
     def __init__(self,
@@ -106,6 +113,8 @@ class MonoGAE(Base3DDetector):
                  num_feature_levels: int = 4,
                  ground_level: int = 1,
                  with_box_refine: bool = True,
+                 proposal_head: Optional[dict] = None,
+                 ground_prior: Optional[str] = None,
                  train_cfg: Optional[dict] = None,
                  test_cfg: Optional[dict] = None,
                  data_preprocessor: Optional[dict] = None,
@@ -147,8 +156,24 @@ class MonoGAE(Base3DDetector):
             raise ValueError('positional_encoding.num_feats * 2 must equal embed_dims')
         self.level_embed = nn.Parameter(torch.empty(num_feature_levels, self.embed_dims))
         normal_(self.level_embed)
-        self.query_embedding = nn.Embedding(num_queries, self.embed_dims * 2)
-        self.reference_points_fc = nn.Linear(self.embed_dims, 2)
+        if ground_prior not in (None, 'denorm'):
+            raise ValueError(f"ground_prior must be None or 'denorm', got {ground_prior!r}")
+        self.ground_prior = ground_prior
+        if ground_prior is not None and (self.ground_module is None or
+                                         self.ground_module.out_channels != 4):
+            raise ValueError("ground_prior='denorm' needs a ground module predicting "
+                             "plane maps (ground_repr 'refined' or 'equation')")
+        self.proposal_head = None
+        if proposal_head is not None:
+            proposal_head = dict(copy.deepcopy(proposal_head))
+            proposal_head.setdefault('type', 'DenseProposalHead')
+            proposal_head.update(num_classes=self.bbox_head.num_classes,
+                                 embed_dims=self.embed_dims,
+                                 num_angle_bins=self.bbox_head.num_angle_bins)
+            self.proposal_head = MODELS.build(proposal_head)
+        else:
+            self.query_embedding = nn.Embedding(num_queries, self.embed_dims * 2)
+            self.reference_points_fc = nn.Linear(self.embed_dims, 2)
         self._last_ground_shape: Optional[Tuple[int, int]] = None
         self._channels_last = False
         self._inference_only = False
@@ -165,7 +190,8 @@ class MonoGAE(Base3DDetector):
             if hasattr(m, 'sampling_offsets') and hasattr(m, 'init_weights'):
                 m.init_weights()  # deformable attention (mmcv or plugin)
         normal_(self.level_embed)
-        xavier_init(self.reference_points_fc, distribution='uniform', bias=0.)
+        if self.proposal_head is None:
+            xavier_init(self.reference_points_fc, distribution='uniform', bias=0.)
         # (the head's output layers are reset by its own init_weights, called above)
 
     # -------------------------------------------------------------- features
@@ -270,13 +296,34 @@ class MonoGAE(Base3DDetector):
         ground = dict(mask=lvl_masks[self.ground_level] if masks is not None else None)
         return enc, dec, ground
 
+    def ground_prior_planes(self, batch_data_samples: Optional[List],
+                            like: Tensor) -> Optional[Tensor]:
+        """(B, 4) unit-normal calibrated planes of the network inputs (``denorm``) when
+        ``ground_prior='denorm'``, else None."""
+        if self.ground_prior is None:
+            return None
+        if batch_data_samples is None:
+            raise ValueError("MonoGAE(ground_prior='denorm') needs the data samples' "
+                             "metainfo['denorm']")
+        planes = []
+        for ds in batch_data_samples:
+            den = ds.metainfo.get('denorm', None)
+            if den is None:
+                raise KeyError(f"sample {ds.metainfo.get('sample_idx', '?')}: "
+                               "ground_prior='denorm' needs metainfo['denorm']")
+            planes.append(torch.as_tensor(den, dtype=like.dtype,
+                                          device=like.device).reshape(4))
+        planes = torch.stack(planes)
+        return planes / planes[:, :3].norm(dim=1, keepdim=True).clamp(min=1e-6)
+
     def forward_ground(self, mlvl_feats: Tuple[Tensor, ...],
-                       mask: Optional[Tensor] = None) -> Dict[str, Optional[Tensor]]:
+                       mask: Optional[Tensor] = None,
+                       prior: Optional[Tensor] = None) -> Dict[str, Optional[Tensor]]:
         """Ground branch (see ``GroundFeatureModule.forward``); empty outputs if off."""
         if self.ground_module is None:
             return dict(ground_embed=None, ground_pos=None, ground_mask=None,
                         ground_map=None)
-        out = self.ground_module(mlvl_feats, mask)
+        out = self.ground_module(mlvl_feats, mask, prior=prior)
         self._last_ground_shape = tuple(out['ground_feat'].shape[-2:])
         return out
 
@@ -289,8 +336,22 @@ class MonoGAE(Base3DDetector):
                               valid_ratios=valid_ratios)
         return dict(memory=memory)
 
-    def pre_decoder(self, memory: Tensor) -> Tuple[Dict, Dict]:
-        """Learnable queries: ``query_pos, query`` (B, Q, C), reference (B, Q, 2)."""
+    def pre_decoder(self, memory: Tensor, spatial_shapes: Optional[Tensor] = None,
+                    level_start_index: Optional[Tensor] = None,
+                    batch_data_samples: Optional[List] = None,
+                    ground_map: Optional[Tensor] = None) -> Tuple[Dict, Dict]:
+        """Queries ``query_pos, query`` (B, Q, C) and reference centres (B, Q, 2):
+        learnable (the paper), or with a ``proposal_head`` selected from the dense
+        predictions on the encoder tokens (returned as ``dense_outs`` for its loss
+        and for ``test_cfg.output='dense'``)."""
+        if self.proposal_head is not None:
+            metas = [ds.metainfo for ds in batch_data_samples]
+            dense = self.proposal_head(memory, spatial_shapes, level_start_index, metas,
+                                       self.bbox_head, ground_map=ground_map)
+            sel = self.proposal_head.select_queries(dense, self.num_queries)
+            return dict(query=sel['query'], query_pos=sel['query_pos'], memory=memory,
+                        reference_points=sel['reference_points'],
+                        reference_lrtb=sel['reference_lrtb']), dict(dense_outs=dense)
         bsz = memory.shape[0]
         query_pos, query = torch.split(self.query_embedding.weight, self.embed_dims, dim=1)
         query_pos = query_pos.unsqueeze(0).expand(bsz, -1, -1)
@@ -304,10 +365,12 @@ class MonoGAE(Base3DDetector):
                         spatial_shapes: Tensor, level_start_index: Tensor,
                         valid_ratios: Tensor, ground_embed: Optional[Tensor] = None,
                         ground_pos: Optional[Tensor] = None,
-                        ground_mask: Optional[Tensor] = None) -> Dict[str, Tensor]:
+                        ground_mask: Optional[Tensor] = None,
+                        reference_lrtb: Optional[Tensor] = None) -> Dict[str, Tensor]:
         hidden_states, references = self.decoder(
             query=query, query_pos=query_pos, value=memory, key_padding_mask=memory_mask,
-            reference_points=reference_points, spatial_shapes=spatial_shapes,
+            reference_points=reference_points, reference_lrtb=reference_lrtb,
+            spatial_shapes=spatial_shapes,
             level_start_index=level_start_index, valid_ratios=valid_ratios,
             ground_embed=ground_embed, ground_pos=ground_pos, ground_mask=ground_mask,
             reg_branches=self.bbox_head.reg_branches if self.with_box_refine else None)
@@ -321,8 +384,15 @@ class MonoGAE(Base3DDetector):
         forward_decoder.  Returns ``(head_inputs, ground_outputs)``."""
         enc_in, dec_in, ground_in = self.pre_transformer(mlvl_feats, batch_data_samples,
                                                          input_shape)
-        ground_out = self.forward_ground(mlvl_feats, **ground_in)
+        ground_out = self.forward_ground(
+            mlvl_feats, prior=self.ground_prior_planes(batch_data_samples, mlvl_feats[0]),
+            **ground_in)
         enc_out = self.forward_encoder(**enc_in)
+        if self.proposal_head is not None:
+            enc_out.update(spatial_shapes=enc_in['spatial_shapes'],
+                           level_start_index=enc_in['level_start_index'],
+                           batch_data_samples=batch_data_samples,
+                           ground_map=ground_out.get('ground_map'))
         tmp_dec_in, head_in = self.pre_decoder(**enc_out)
         dec_in.update(tmp_dec_in)
         dec_in.update(ground_embed=ground_out['ground_embed'],
@@ -347,7 +417,12 @@ class MonoGAE(Base3DDetector):
                                'folded into the convolutions) and cannot be trained; '
                                'build a fresh model for training')
         head_in, ground_out = self._run(batch_inputs, batch_data_samples)
+        dense = head_in.pop('dense_outs', None)
         losses = self.bbox_head.loss(**head_in, batch_data_samples=batch_data_samples)
+        if dense is not None:
+            losses.update(self.proposal_head.loss(
+                dense, self.bbox_head._collect_gt(batch_data_samples),
+                [ds.metainfo for ds in batch_data_samples], self.bbox_head))
         if self.ground_module is not None:
             losses.update(self.ground_module.loss(ground_out['ground_map'],
                                                   batch_data_samples))
@@ -356,9 +431,15 @@ class MonoGAE(Base3DDetector):
     def predict(self, batch_inputs: Union[dict, Tensor], batch_data_samples: List,
                 rescale: bool = True) -> List:
         head_in, ground_out = self._run(batch_inputs, batch_data_samples)
-        res3d, res2d = self.bbox_head.predict(**head_in,
-                                              batch_data_samples=batch_data_samples,
-                                              rescale=rescale)
+        dense = head_in.pop('dense_outs', None)
+        if dense is not None and (self.test_cfg or {}).get('output', 'decoder') == 'dense':
+            res3d, res2d = self.bbox_head.predict_by_feat(
+                self.proposal_head.predictions(dense),
+                [ds.metainfo for ds in batch_data_samples], rescale=rescale)
+        else:
+            res3d, res2d = self.bbox_head.predict(**head_in,
+                                                  batch_data_samples=batch_data_samples,
+                                                  rescale=rescale)
         for r3, r2, ds in zip(res3d, res2d, batch_data_samples):
             if rescale and ds.metainfo.get('cam_perturbation', None) is not None:
                 undo_camera_perturbation(r3, r2, ds.metainfo)
@@ -367,7 +448,9 @@ class MonoGAE(Base3DDetector):
             for ds, gmap in zip(samples, ground_out['ground_map']):
                 ds.pred_ground_map = gmap.detach()
         attn = self.get_ground_attn_weights()
-        if attn and attn[-1] is not None:
+        from_decoder = dense is None or \
+            (self.test_cfg or {}).get('output', 'decoder') != 'dense'
+        if attn and attn[-1] is not None and from_decoder:
             # last decoder layer, mean over heads, rows of the predicted queries
             last = attn[-1].detach().mean(1)  # (B, Q, Hg*Wg)
             for b, (ds, r3) in enumerate(zip(samples, res3d)):
@@ -381,6 +464,7 @@ class MonoGAE(Base3DDetector):
         """'tensor' mode: raw head outputs of all decoder layers (L, B, Q, ...) and
         ``ground_map`` (no post-processing)."""
         head_in, ground_out = self._run(batch_inputs, batch_data_samples)
+        head_in.pop('dense_outs', None)
         outs = self.bbox_head(**head_in)
         outs['ground_map'] = ground_out.get('ground_map')
         return outs

@@ -164,10 +164,15 @@ class GroundFeatureModule(BaseModule):
         return out
 
     def forward(self, mlvl_feats: Sequence[Tensor],
-                mask: Optional[Tensor] = None) -> Dict[str, Optional[Tensor]]:
+                mask: Optional[Tensor] = None,
+                prior: Optional[Tensor] = None) -> Dict[str, Optional[Tensor]]:
         """Args:
             mlvl_feats: neck outputs, each (B, C_in, H_l, W_l).
             mask: (B, Hg, Wg) bool padding mask of the fuse level (True = padding) or None.
+            prior: (B, C) per-frame prior of the map (e.g. the calibrated plane
+                ``denorm`` for the plane representations): the map is then
+                ``prior + raw * map_scale`` (a residual on the calibration) instead of
+                ``map_offset + raw * map_scale``.
 
         Returns dict:
             ``ground_feat`` f_G (B, C, Hg, Wg); ``ground_embed`` (B, Hg*Wg, C);
@@ -190,8 +195,14 @@ class GroundFeatureModule(BaseModule):
         ground_map = None
         if self.with_ground_predictor:
             raw = self.pred_out(self.predictor(feat))
-            ground_map = raw * self.map_scale.view(1, -1, 1, 1) + \
-                self.map_offset.view(1, -1, 1, 1)
+            if prior is not None:
+                if prior.shape != (b, self.out_channels):
+                    raise ValueError(f'GroundFeatureModule: prior must be ({b}, '
+                                     f'{self.out_channels}), got {tuple(prior.shape)}')
+                offset = prior.to(raw.dtype)[:, :, None, None]
+            else:
+                offset = self.map_offset.view(1, -1, 1, 1)
+            ground_map = raw * self.map_scale.view(1, -1, 1, 1) + offset
         return dict(ground_feat=feat, ground_embed=embed, ground_pos=pos,
                     ground_mask=flat_mask, ground_map=ground_map)
 

@@ -272,6 +272,14 @@ class MonoGAEHead(BaseModule):
             ref = references[i] if self.with_box_refine else references[0]
             outs.append(self.forward_layer(i, hidden_states[i], ref))
         res = {k: torch.stack([o[k] for o in outs]) for k in outs[0]}
+        return self.finalize_depth(res, ground_map, batch_img_metas)
+
+    def finalize_depth(self, res: Dict[str, Tensor], ground_map: Optional[Tensor] = None,
+                       batch_img_metas: Optional[List[dict]] = None) -> Dict[str, Tensor]:
+        """Raw branch outputs (L, B, Q, ...) with ``depth_logit`` / ``ground_log_var``
+        -> ``depth`` in metres and, with ``depth_from_ground``, the depth candidates and
+        their uncertainty-weighted ensemble (see :meth:`forward`).  Also used by
+        :class:`DenseProposalHead`, whose cells play the role of queries."""
         res['depth'] = 1.0 / (res.pop('depth_logit').sigmoid() + 1e-6) - 1.0
         ground_log_var = res.pop('ground_log_var')
         if self.depth_from_ground is not None and batch_img_metas is not None:
@@ -374,6 +382,15 @@ class MonoGAEHead(BaseModule):
                       metas: List[dict]) -> Dict[str, Tensor]:
         """Losses of one decoder layer; ``layer_out`` tensors are (B, Q, ...)."""
         b_idx, q_idx, g_idx = self._assign(layer_out, gts, metas)
+        return self.loss_matched(layer_out, b_idx, q_idx, g_idx, gts, metas)
+
+    def loss_matched(self, layer_out: Dict[str, Tensor], b_idx: Tensor, q_idx: Tensor,
+                     g_idx: Tensor, gts: List[Dict[str, Tensor]], metas: List[dict],
+                     with_cls: bool = True) -> Dict[str, Tensor]:
+        """Losses of predictions ``layer_out`` (B, Q, ...) given the assignment
+        ``(batch, query, gt)`` indices (each (P,), ``gt`` indexing image ``batch``'s
+        ground truth).  ``with_cls=False`` leaves the classification loss to the caller
+        (the dense head supervises its heatmap with a Gaussian focal loss)."""
         bsz, nq, k = layer_out['cls'].shape
         # gather the matched ground truth (concatenated over images)
         offsets = [0]
@@ -392,8 +409,9 @@ class MonoGAEHead(BaseModule):
         num_pos = float(num_pos)
 
         losses = dict()
-        losses['loss_cls'] = self.loss_cls(layer_out['cls'].reshape(-1, k),
-                                           labels.reshape(-1), avg_factor=num_pos)
+        if with_cls:
+            losses['loss_cls'] = self.loss_cls(layer_out['cls'].reshape(-1, k),
+                                               labels.reshape(-1), avg_factor=num_pos)
         sel = {key: v[b_idx, q_idx] for key, v in layer_out.items() if key != 'cls'}
         losses['loss_bbox'] = self.loss_bbox(sel['lrtb'], tgt['lrtb'], avg_factor=num_pos)
         losses['loss_center'] = self.loss_center(sel['center'], tgt['center'],
@@ -496,6 +514,10 @@ class MonoGAEHead(BaseModule):
             r3.scores_3d = scores
             r3.labels_3d = labels
             r3.depth_log_var = outs['depth_log_var'][b, q]
+            # the depth candidates (z of the gravity centre, metres; a flip keeps z)
+            for name in ('depth_direct', 'depth_ground'):
+                if name in outs:
+                    setattr(r3, name, outs[name][b, q])
             r3.query_index = q  # which decoder query each prediction comes from
             r2 = InstanceData()
             r2.bboxes = boxes2d

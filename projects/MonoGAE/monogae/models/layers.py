@@ -311,12 +311,15 @@ class GroundGuidedDecoder(BaseModule):
                 spatial_shapes: Tensor, level_start_index: Tensor, valid_ratios: Tensor,
                 ground_embed: Optional[Tensor] = None, ground_pos: Optional[Tensor] = None,
                 ground_mask: Optional[Tensor] = None,
-                reg_branches: Optional[nn.ModuleList] = None) -> Tuple[Tensor, Tensor]:
+                reg_branches: Optional[nn.ModuleList] = None,
+                reference_lrtb: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         if reference_points.shape[-1] != 2:
             raise ValueError('GroundGuidedDecoder: initial reference_points must be '
                              f'(B, Q, 2), got {tuple(reference_points.shape)}')
         ref_center = reference_points
-        ref_lrtb = None
+        # optional initial extents (B, Q, 4) (query selection): box references from
+        # the first layer on
+        ref_lrtb = reference_lrtb
         hidden: List[Tensor] = []
         refs: List[Tensor] = [ref_center]
         for i, layer in enumerate(self.layers):

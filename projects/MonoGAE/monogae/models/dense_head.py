@@ -1,0 +1,253 @@
+"""Dense supervision of the visual encoder's tokens and query selection (two-stage).
+
+A DETR decoder trained from scratch with one-to-one (Hungarian) matching gets one
+positive per object and decoder layer per step, and its learnable queries start
+anywhere: it needs many steps before it finds objects at all.  This head gives every
+object a dense, CenterNet-style target on the encoder's stride-8 tokens and picks the
+decoder's queries from them (Deformable DETR's two-stage variant, with DINO's top-k
+query selection; the per-cell targets follow CenterNet / MonoDLE):
+
+* per cell of encoder level ``level`` (default the 1/8 level): a class heatmap (K)
+  and the same 3D parametrisation as :class:`MonoGAEHead` (projected gravity centre
+  as an offset from the cell centre, 2D extents ``(l, r, t, b)``, depth with its
+  uncertainty and the ground-plane candidate, size residual, heading bins);
+* training: the heatmap is supervised with the Gaussian focal loss against Gaussians
+  at the projected centres (radius from the 2D box, CenterNet); the regression
+  targets sit on the cell holding each projected centre (clamped to the grid for
+  centres outside the image) and on its neighbours within ``reg_radius`` cells,
+  with :meth:`MonoGAEHead.loss_matched` (the decoder's own losses and weights);
+* query selection: the ``num_queries`` highest local maxima of the heatmap (3x3
+  max-pool) give the decoder's reference centres and extents (detached) and, through
+  a projection of the tokens there, its content queries; the positional queries are
+  an MLP of the sine encoding of the reference centre.
+
+Frames: cells are on the padded network input (stride ``in_w / w`` x ``in_h / h``
+pixels); centres and extents are normalised by the unpadded ``img_shape`` (W, H) as
+in :mod:`monogae.models.coder`.
+"""
+from typing import Dict, List, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from mmdet.models.layers.transformer import MLP
+from mmdet.models.layers.transformer.utils import coordinate_to_encoding
+from mmdet.models.utils.gaussian_target import gaussian_radius, gen_gaussian_target
+from mmdet.utils import reduce_mean
+from mmdet3d.registry import MODELS
+from mmengine.model import BaseModule, bias_init_with_prob
+from torch import Tensor, nn
+
+from .coder import depth_to_logit
+
+__all__ = ['DenseProposalHead']
+
+
+@MODELS.register_module()
+class DenseProposalHead(BaseModule):
+    """Dense head on the encoder's tokens + top-k query selection (module docstring).
+
+    Args:
+        num_classes (int): object classes (set by the detector from its head).
+        embed_dims (int): channels of the encoder memory (set by the detector).
+        level (int): encoder level of the dense predictions (0 = stride 8).
+        num_convs (int): 3x3 conv + ReLU layers before the 1x1 outputs.
+        num_angle_bins (int): heading bins (as the decoder head).
+        depth_bias_init (float): initial depth (metres).
+        reg_radius (int): regression targets on the (2r+1)^2 cells around the centre
+            cell (0: the centre cell only, as CenterNet).
+        min_overlap (float): CenterNet's Gaussian radius parameter.
+        loss_heatmap (dict): ``mmdet.GaussianFocalLoss``.
+        reg_loss_weight (float): factor on the regression losses taken from the
+            decoder head.
+        nms_kernel (int): max-pool kernel of the local-maximum selection.
+    """
+
+    def __init__(self,
+                 num_classes: int = 3,
+                 embed_dims: int = 256,
+                 level: int = 0,
+                 num_convs: int = 1,
+                 num_angle_bins: int = 12,
+                 depth_bias_init: float = 30.0,
+                 reg_radius: int = 0,
+                 min_overlap: float = 0.7,
+                 loss_heatmap: dict = dict(type='mmdet.GaussianFocalLoss', loss_weight=1.0),
+                 reg_loss_weight: float = 1.0,
+                 nms_kernel: int = 3,
+                 init_cfg=None) -> None:
+        super().__init__(init_cfg=init_cfg)
+        self.num_classes = num_classes
+        self.embed_dims = embed_dims
+        self.level = level
+        self.num_angle_bins = num_angle_bins
+        self.depth_bias_init = depth_bias_init
+        self.reg_radius = int(reg_radius)
+        self.min_overlap = min_overlap
+        self.reg_loss_weight = reg_loss_weight
+        if nms_kernel % 2 != 1:
+            raise ValueError(f'nms_kernel must be odd, got {nms_kernel}')
+        self.nms_kernel = nms_kernel
+        c = embed_dims
+        tower = []
+        for _ in range(num_convs):
+            tower += [nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True)]
+        self.tower = nn.Sequential(*tower)
+        # outputs: class (K), centre offset (2), lrtb (4), depth (3), size (3), heading
+        self.splits = (num_classes, 2, 4, 3, 3, 2 * num_angle_bins)
+        self.out_conv = nn.Conv2d(c, sum(self.splits), 1)
+        self.loss_heatmap = MODELS.build(loss_heatmap)
+        # query selection: content from the selected tokens, position from the centre
+        self.query_proj = nn.Sequential(nn.Linear(c, c), nn.LayerNorm(c))
+        self.query_pos_head = MLP(c, c, c, 2)
+        self._reset_output()
+
+    def _reset_output(self) -> None:
+        w, b = self.out_conv.weight, self.out_conv.bias
+        nn.init.normal_(w, std=1e-3)
+        nn.init.zeros_(b)
+        k = self.num_classes
+        with torch.no_grad():
+            b[:k] = bias_init_with_prob(0.01)
+            b[k + 2:k + 6] = -2.0  # lrtb: sigmoid(-2) of the image size
+            b[k + 6] = float(depth_to_logit(torch.tensor(float(self.depth_bias_init))))
+
+    def init_weights(self) -> None:
+        super().init_weights()
+        self._reset_output()
+
+    # ------------------------------------------------------------------ forward
+    def level_feature(self, memory: Tensor, spatial_shapes: Tensor,
+                      level_start_index: Tensor) -> Tensor:
+        """Tokens of ``level`` as a map (B, C, h, w)."""
+        h, w = (int(v) for v in spatial_shapes[self.level])
+        start = int(level_start_index[self.level])
+        tokens = memory[:, start:start + h * w]
+        return tokens.transpose(1, 2).reshape(memory.shape[0], -1, h, w)
+
+    def forward(self, memory: Tensor, spatial_shapes: Tensor, level_start_index: Tensor,
+                batch_img_metas: List[dict], bbox_head, ground_map: Optional[Tensor] = None
+                ) -> Dict[str, Tensor]:
+        """Dense predictions, each (B, N, ...) with N = h * w cells (row-major), in
+        the format of :meth:`MonoGAEHead.forward` (``bbox_head`` finalises the depth:
+        candidates and their ensemble), plus ``feat`` (B, N, C) the level's tokens and
+        ``grid`` = (h, w)."""
+        fmap = self.level_feature(memory, spatial_shapes, level_start_index)
+        bsz, _, h, w = fmap.shape
+        out = self.out_conv(self.tower(fmap)).flatten(2).transpose(1, 2)  # (B, N, O)
+        cls, off, lrtb, depth, dims, angle = torch.split(out, self.splits, dim=-1)
+        in_h, in_w = batch_img_metas[0].get('batch_input_shape',
+                                            batch_img_metas[0]['img_shape'][:2])
+        sx, sy = float(in_w) / w, float(in_h) / h
+        ys, xs = torch.meshgrid(torch.arange(h, device=out.device, dtype=out.dtype),
+                                torch.arange(w, device=out.device, dtype=out.dtype),
+                                indexing='ij')
+        cell = torch.stack([(xs.reshape(-1) + 0.5) * sx, (ys.reshape(-1) + 0.5) * sy], -1)
+        wh = out.new_tensor([[float(m['img_shape'][1]), float(m['img_shape'][0])]
+                             for m in batch_img_metas])  # (B, 2)
+        center = (cell[None] + off * out.new_tensor([sx, sy])) / wh[:, None]
+        res = dict(cls=cls, center=center, lrtb=lrtb.sigmoid(), depth_logit=depth[..., 0],
+                   depth_log_var=depth[..., 1], ground_log_var=depth[..., 2], dim_res=dims,
+                   angle_cls=angle[..., :self.num_angle_bins],
+                   angle_res=angle[..., self.num_angle_bins:])
+        res = {k: v[None] for k, v in res.items()}
+        res = {k: v[0] for k, v in bbox_head.finalize_depth(res, ground_map,
+                                                            batch_img_metas).items()}
+        res['feat'] = fmap.flatten(2).transpose(1, 2)
+        res['grid'] = (h, w)
+        res['stride'] = (sx, sy)
+        return res
+
+    def local_maxima(self, cls: Tensor, grid: Tuple[int, int]) -> Tensor:
+        """Class scores (B, N, K) with every non-local-maximum cell set to 0
+        (per class, ``nms_kernel`` max-pool over the (h, w) grid)."""
+        h, w = grid
+        heat = cls.sigmoid().transpose(1, 2).reshape(cls.shape[0], -1, h, w)
+        pad = (self.nms_kernel - 1) // 2
+        hmax = F.max_pool2d(heat, self.nms_kernel, stride=1, padding=pad)
+        heat = heat * (hmax == heat).to(heat.dtype)
+        return heat.flatten(2).transpose(1, 2)
+
+    def select_queries(self, dense: Dict[str, Tensor], num_queries: int
+                       ) -> Dict[str, Tensor]:
+        """Top ``num_queries`` local maxima -> ``query``, ``query_pos`` (B, Q, C),
+        ``reference_points`` (B, Q, 2) and ``reference_lrtb`` (B, Q, 4) (detached),
+        ``query_index`` (B, Q) cell indices."""
+        scores = self.local_maxima(dense['cls'].detach(), dense['grid']).max(-1).values
+        k = min(num_queries, scores.shape[1])
+        idx = scores.topk(k, dim=1).indices  # (B, Q)
+
+        def take(t):
+            return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1]))
+
+        ref = take(dense['center'].detach()).clamp(1e-4, 1 - 1e-4)
+        lrtb = take(dense['lrtb'].detach()).clamp(1e-4, 1 - 1e-4)
+        query = self.query_proj(take(dense['feat']))
+        pos = coordinate_to_encoding(ref, num_feats=self.embed_dims // 2)
+        return dict(query=query, query_pos=self.query_pos_head(pos),
+                    reference_points=ref, reference_lrtb=lrtb, query_index=idx)
+
+    # ------------------------------------------------------------------ targets
+    def targets(self, gts: List[Dict[str, Tensor]], dense: Dict[str, Tensor],
+                metas: List[dict]) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Gaussian heatmaps (B, N, K) and the regression assignment ``(batch, cell,
+        gt)`` (each (P,)) from encoded targets (``MonoGAEHead._collect_gt``)."""
+        h, w = dense['grid']
+        sx, sy = dense['stride']
+        device = dense['cls'].device
+        heat = dense['cls'].new_zeros((len(gts), self.num_classes, h, w))
+        b_idx, c_idx, g_idx = [], [], []
+        r = self.reg_radius
+        for b, (gt, meta) in enumerate(zip(gts, metas)):
+            n = len(gt['labels'])
+            if n == 0:
+                continue
+            img_h, img_w = meta['img_shape'][:2]
+            uv = gt['center'] * gt['center'].new_tensor([float(img_w), float(img_h)])
+            ix = (uv[:, 0] / sx).floor().long().clamp(0, w - 1)
+            iy = (uv[:, 1] / sy).floor().long().clamp(0, h - 1)
+            box = gt['bboxes_2d']
+            bw = ((box[:, 2] - box[:, 0]) / sx).clamp(min=0)
+            bh = ((box[:, 3] - box[:, 1]) / sy).clamp(min=0)
+            for j in range(n):
+                rad = max(0, int(gaussian_radius((float(bh[j]), float(bw[j])),
+                                                 self.min_overlap)))
+                gen_gaussian_target(heat[b, int(gt['labels'][j])],
+                                    [int(ix[j]), int(iy[j])], rad)
+            offs = torch.arange(-r, r + 1, device=device)
+            dy, dx = torch.meshgrid(offs, offs, indexing='ij')
+            cx = (ix.to(device)[:, None] + dx.reshape(1, -1))
+            cy = (iy.to(device)[:, None] + dy.reshape(1, -1))
+            ok = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+            gidx = torch.arange(n, device=device)[:, None].expand_as(cx)
+            cells = (cy * w + cx)[ok]
+            b_idx.append(torch.full_like(cells, b))
+            c_idx.append(cells)
+            g_idx.append(gidx[ok])
+        heat = heat.flatten(2).transpose(1, 2)
+        if not b_idx:
+            e = torch.zeros(0, dtype=torch.long, device=device)
+            return heat, e, e, e
+        return heat, torch.cat(b_idx), torch.cat(c_idx), torch.cat(g_idx)
+
+    def loss(self, dense: Dict[str, Tensor], gts: List[Dict[str, Tensor]],
+             metas: List[dict], bbox_head) -> Dict[str, Tensor]:
+        """``enc.loss_heatmap`` and ``enc.loss_*`` (the decoder head's regression
+        losses on the assigned cells, times ``reg_loss_weight``)."""
+        heat, b_idx, c_idx, g_idx = self.targets(gts, dense, metas)
+        num_obj = sum(len(g['labels']) for g in gts)
+        avg = float(reduce_mean(heat.new_tensor(float(num_obj))).clamp(min=1.0))
+        pred = dense['cls'].sigmoid().clamp(1e-4, 1 - 1e-4)
+        losses = dict(loss_heatmap=self.loss_heatmap(pred, heat, avg_factor=avg))
+        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride')}
+        reg = bbox_head.loss_matched(outs, b_idx, c_idx, g_idx, gts, metas, with_cls=False)
+        losses.update({k: v * self.reg_loss_weight for k, v in reg.items()})
+        return {f'enc.{k}': v for k, v in losses.items()}
+
+    def predictions(self, dense: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        """Dense outputs ready for :meth:`MonoGAEHead.predict_by_feat` (cells that are
+        not local maxima get a score of 0)."""
+        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride')}
+        scores = self.local_maxima(outs['cls'], dense['grid'])
+        outs['cls'] = torch.logit(scores.clamp(1e-6, 1 - 1e-6))
+        return outs
+

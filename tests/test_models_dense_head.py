@@ -1,0 +1,147 @@
+"""DenseProposalHead (dense supervision of the encoder tokens + query selection) and the
+calibrated-plane prior of the ground map: targets, selection, losses, predictions."""
+import copy
+import os.path as osp
+
+import pytest
+import torch
+from mmdet3d.registry import MODELS
+from mmengine import Config
+
+import monogae.models  # noqa: F401
+from monogae.models.testing import make_fake_batch
+
+ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
+SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
+HW = (64, 128)
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _model(proposal=True, prior='denorm', depth='denorm', seed=0, **head_kw):
+    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
+    cfg.num_queries = 20
+    cfg.bbox_head.depth_from_ground = depth
+    if proposal:
+        cfg.proposal_head = dict(type='DenseProposalHead', **head_kw)
+    cfg.ground_prior = prior
+    torch.manual_seed(seed)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    return model
+
+
+def _head_gts(model, batch):
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    return data, model.bbox_head._collect_gt(data['data_samples'])
+
+
+def test_heatmap_peaks_and_regression_cells_at_the_projected_centres():
+    model = _model(reg_radius=1)
+    batch = make_fake_batch(2, HW, num_objects=(3, 0), seed=1)
+    data, gts = _head_gts(model, batch)
+    metas = [ds.metainfo for ds in data['data_samples']]
+    h, w = HW[0] // 8, HW[1] // 8
+    dense = dict(cls=torch.zeros(2, h * w, 3), grid=(h, w), stride=(8.0, 8.0))
+    heat, b_idx, c_idx, g_idx = model.proposal_head.targets(gts, dense, metas)
+    assert heat.shape == (2, h * w, 3)
+    gt = gts[0]
+    uv = gt['center'] * torch.tensor([HW[1], HW[0]], dtype=torch.float32)
+    for j in range(len(gt['labels'])):
+        ix = int(uv[j, 0] // 8)
+        iy = int(uv[j, 1] // 8)
+        # the Gaussian peaks (1.0) at the cell holding the projected centre
+        assert heat[0, iy * w + ix, int(gt['labels'][j])] == pytest.approx(1.0)
+        cells = set(c_idx[(b_idx == 0) & (g_idx == j)].tolist())
+        # 3x3 neighbourhood (clipped at the border) carries the regression targets
+        expect = {(iy + dy) * w + ix + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+                  if 0 <= iy + dy < h and 0 <= ix + dx < w}
+        assert cells == expect
+    assert heat[1].max() == 0 and not bool((b_idx == 1).any())  # the empty frame
+    # radius 0: exactly one regression cell per object
+    model.proposal_head.reg_radius = 0
+    _, b0, _, _ = model.proposal_head.targets(gts, dense, metas)
+    assert len(b0) == sum(len(g['labels']) for g in gts)
+
+
+def test_query_selection_takes_local_maxima_in_score_order():
+    model = _model()
+    head = model.proposal_head
+    h, w = 4, 6
+    cls = torch.full((1, h * w, 3), -8.0)
+    cls[0, 1 * w + 1, 0] = 3.0          # a peak
+    cls[0, 1 * w + 2, 0] = 2.0          # its neighbour: suppressed by the max-pool
+    cls[0, 3 * w + 5, 2] = 1.0          # another peak, other class
+    dense = dict(cls=cls, grid=(h, w), center=torch.rand(1, h * w, 2),
+                 lrtb=torch.rand(1, h * w, 4), feat=torch.randn(1, h * w, head.embed_dims))
+    sel = head.select_queries(dense, num_queries=3)
+    assert sel['query_index'][0, :2].tolist() == [1 * w + 1, 3 * w + 5]
+    assert 1 * w + 2 not in sel['query_index'][0].tolist()
+    assert torch.allclose(sel['reference_points'][0, 0], dense['center'][0, 1 * w + 1])
+    assert sel['query'].shape == (1, 3, head.embed_dims)
+    assert sel['query_pos'].shape == (1, 3, head.embed_dims)
+    scores = head.local_maxima(cls, (h, w))
+    assert scores[0, 1 * w + 2, 0] == 0 and scores[0, 1 * w + 1, 0] > 0.9
+
+
+def test_two_stage_losses_gradients_and_both_outputs():
+    model = _model(reg_radius=1)
+    model.train()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 1e-2)
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    for key in ('enc.loss_heatmap', 'enc.loss_center', 'enc.loss_bbox', 'enc.loss_depth',
+                'enc.loss_angle', 'enc.loss_dim', 'loss_cls', 'loss_ground'):
+        assert key in losses and torch.isfinite(losses[key]), key
+    total = sum(v for k, v in losses.items() if 'loss' in k)
+    total.backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+    assert not hasattr(model, 'query_embedding')  # queries come from the encoder
+    model.eval()
+    with torch.no_grad():
+        data = model.data_preprocessor(copy.deepcopy(batch), False)
+        for output in ('decoder', 'dense'):
+            model.test_cfg = dict(max_per_img=10, score_thr=0.0, output=output)
+            model.bbox_head.test_cfg = model.test_cfg
+            out = model.predict(data['inputs'], data['data_samples'])
+            inst = out[0].pred_instances_3d
+            assert len(inst) == 10
+            assert 'depth_direct' in inst and 'depth_ground' in inst
+            assert torch.isfinite(inst.bboxes_3d.tensor).all()
+
+
+def test_ground_prior_starts_at_the_calibrated_plane_and_follows_it():
+    model = _model(proposal=False)
+    batch = make_fake_batch(2, HW, num_objects=(2, 1), seed=0, cam_height=7.5)
+    # a pitched, rolled camera on the second frame
+    tilted = torch.tensor([0.05, -0.97, -0.2, 5.0])
+    tilted[:3] /= tilted[:3].norm()
+    batch['data_samples'][1].set_metainfo(dict(denorm=tilted.tolist()))
+    model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    with torch.no_grad():
+        feats = model.extract_feat(data['inputs'])
+        prior = model.ground_prior_planes(data['data_samples'], feats[0])
+        gmap = model.forward_ground(feats, prior=prior)['ground_map']
+    # a fresh predictor outputs ~0: the map equals each frame's plane everywhere
+    assert torch.allclose(gmap[0].mean((1, 2)), torch.tensor([0, -1.0, 0, 7.5]), atol=0.05)
+    assert torch.allclose(gmap[1].mean((1, 2)), tilted, atol=0.05)
+    with pytest.raises(ValueError, match='ground_prior'):
+        _model(proposal=False, prior='lidar')
+    ds = copy.deepcopy(data['data_samples'])
+    meta = dict(ds[0].metainfo)
+    meta.pop('denorm')
+    ds[0].set_metainfo(meta)
+    del ds[0].denorm  # metainfo keys are attributes of the data sample
+    with pytest.raises(KeyError, match='denorm'):
+        model.ground_prior_planes(ds, feats[0])
