@@ -1,9 +1,12 @@
 """monogae.evaluation: KITTI-protocol AP on CPU, the Rope3D score, the KITTI
-label format and the robustness protocol.
+label format, the robustness protocol and the error analysis.
 
 Registered in mmdet3d's ``METRICS``: ``RoadsideKittiMetric``,
 ``Rope3DMetric``.
 """
+from .error_analysis import (AnalysisProtocol, analyze, format_error_tables,
+                             format_oracle_table, match_frame, oracle_annos,
+                             protocol_from_metric)
 from .evaluate import (apply_protocol, evaluate_kitti, evaluate_rope3d,
                        format_kitti_table, format_rope3d_table, kitti_json,
                        parse_iou_settings, rope3d_json)
@@ -29,5 +32,7 @@ __all__ = [
     'predictions_to_annos', 'project_boxes_2d', 'bev_box_overlap',
     'd3_box_overlap', 'image_box_overlap', 'RoiMask', 'ROPE3D_FINE_TO_COARSE',
     'insert_extrinsic_perturbation', 'parse_perturb_arg',
-    'robustness_settings', 'format_robustness_table'
+    'robustness_settings', 'format_robustness_table', 'AnalysisProtocol',
+    'analyze', 'format_error_tables', 'format_oracle_table', 'match_frame',
+    'oracle_annos', 'protocol_from_metric'
 ]

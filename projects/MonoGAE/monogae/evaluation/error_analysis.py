@@ -1,0 +1,782 @@
+"""Error analysis of monocular 3D detections (issue 13): what limits the AP.
+
+Pure functions over per-frame annos (layout in :mod:`.kitti_ap`), testable without a
+model; ``tools/analyze_errors.py`` runs a checkpoint and calls :func:`analyze`.
+
+1. **Matching** (:func:`match_frame`): per class, predictions in descending score
+   order each take the unmatched ground truth of their class with the highest 2D IoU
+   (:func:`.overlaps.image_box_overlap`) when it is ``>= match_iou`` (0.5).
+2. **Statistics** (:func:`error_table`, :func:`error_statistics`), per class and
+   distance bin of the ground truth (``hypot(x, z)`` of the bottom centre, the
+   conventions' "distance"; default bins 0-30, 30-60, 60-90, >= 90 m): number of GT,
+   matched, unmatched GT, recall, unmatched predictions (binned by their own distance),
+   the median absolute / relative / signed depth error (depth = z of the gravity
+   centre), the median absolute size errors ``(l, h, w)`` and relative size error, the
+   heading error (``|wrap(ry_pred - ry_gt)|``, degrees) and the same modulo 180 deg
+   (``min(e, 180 - e)``: a box turned round has the same BEV footprint), each as a
+   median and the fraction above 30 deg, the projected-centre error (pixels of the
+   original image) and, for every depth candidate the model reports (fields
+   ``depth_*`` of ``pred_instances_3d`` except ``depth_log_var``, e.g.
+   ``depth_direct``, ``depth_ground``), that candidate's depth errors.
+3. **Oracle table** (MonoDLE's error analysis, :func:`oracle_ap`): AP3D (and APBEV)
+   |R40 at the protocol's level (KITTI moderate) with the project's KITTI AP code, when
+   the matched predictions take the ground truth's depth, projected centre, size,
+   heading, or all of them.  The location of a box is the back-projection of its
+   projected gravity centre ``(u, v)`` at its (homogeneous) depth with the frame's
+   ``cam2img`` (as :func:`monogae.models.coder.decode_boxes` does), so replacing the
+   depth keeps ``(u, v)`` (the box moves along its ray) and replacing the centre keeps
+   the depth.  The model predicts the observation angle, so a box that moves keeps its
+   ``alpha`` (``ry`` follows the new ray); the heading oracle sets ``ry`` to the
+   ground truth's.  A new height keeps the gravity centre (the bottom centre moves).
+   2D boxes are never replaced.  With every field replaced the box is the GT box.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .evaluate import apply_protocol, evaluate_kitti, parse_iou_settings
+from .info_io import load_info_frames, predictions_to_annos, wrap_angle
+from .kitti_ap import (KITTI_DIFFICULTIES, OVERALL_DIFFICULTY, DifficultyLevel,
+                       clean_data)
+from .overlaps import image_box_overlap
+
+__all__ = [
+    'DISTANCE_BINS', 'ORACLE_ROWS', 'AnalysisProtocol', 'protocol_from_metric',
+    'prediction_record', 'prepare_annos', 'depth_candidate_names', 'match_frame',
+    'match_frames', 'error_table', 'error_statistics', 'oracle_annos', 'oracle_ap',
+    'analyze', 'format_error_tables', 'format_oracle_table', 'bin_label', 'json_safe'
+]
+
+DISTANCE_BINS: Tuple[Tuple[float, float], ...] = ((0.0, 30.0), (30.0, 60.0),
+                                                  (60.0, 90.0), (90.0, math.inf))
+# Oracle rows: what the matched predictions take from their ground truth.
+ORACLE_ROWS: Dict[str, Tuple[str, ...]] = {
+    'none': (),
+    'depth': ('depth', ),
+    'center': ('center', ),
+    'size': ('size', ),
+    'heading': ('heading', ),
+    'all': ('depth', 'center', 'size', 'heading'),
+}
+_FIELDS = ('depth', 'center', 'size', 'heading')
+DEFAULT_IOU = dict(Car=0.5, Pedestrian=0.25, Cyclist=0.25)
+
+
+# ----------------------------------------------------------------------------- protocol
+@dataclass
+class AnalysisProtocol:
+    """What the analysis takes from the evaluator (defaults: RoadsideKittiMetric's).
+
+    Args:
+        classes: evaluated classes (None: the dataset's).
+        iou_thresholds: one ``{class: IoU}`` setting of the AP (an IoU may be a
+            ``(2d, bev, 3d)`` triple, as in the metric).
+        level: difficulty level of the oracle AP (KITTI moderate).
+        metric: ``'R40'`` or ``'R11'``.
+        similar_classes: GT names ignored per class (None: KITTI's).
+        class_merge, drop_unmapped_gt, max_distance, roi, bbox_source: the metric's
+            protocol (see :func:`.evaluate.apply_protocol`, :func:`predictions_to_annos`).
+        match_iou: 2D IoU of the matching.
+        stats_level: count only the GT valid at this level in the statistics (None:
+            every GT of the class); the others still take part in the matching.
+        bins: distance bins ``(lo, hi)``, ``lo <= d < hi``.
+        device: overlap device of the AP.
+    """
+    classes: Optional[List[str]] = None
+    iou_thresholds: Mapping = field(default_factory=lambda: dict(DEFAULT_IOU))
+    level: DifficultyLevel = KITTI_DIFFICULTIES[1]
+    metric: str = 'R40'
+    similar_classes: Optional[Mapping[str, Sequence[str]]] = None
+    class_merge: Optional[Mapping[str, Sequence[str]]] = None
+    drop_unmapped_gt: bool = False
+    max_distance: Optional[float] = None
+    roi: object = None
+    bbox_source: str = 'auto'
+    match_iou: float = 0.5
+    stats_level: Optional[DifficultyLevel] = None
+    bins: Sequence[Tuple[float, float]] = DISTANCE_BINS
+    device: str = 'auto'
+
+
+def _first_setting(iou_thresholds, classes):
+    if isinstance(iou_thresholds, Mapping):
+        return dict(iou_thresholds)
+    if np.isscalar(iou_thresholds):
+        return {c: float(iou_thresholds) for c in classes}
+    first = list(iou_thresholds)[0]
+    if isinstance(first, Mapping):
+        return dict(first)
+    return {c: float(first) for c in classes}
+
+
+def protocol_from_metric(metric, level_name: str = 'moderate',
+                         **overrides) -> AnalysisProtocol:
+    """The :class:`AnalysisProtocol` of a built ``RoadsideKittiMetric`` (first IoU
+    setting, its difficulty levels; the oracle level is ``level_name`` when the metric
+    has it, else its last level) or ``Rope3DMetric`` (its first IoU for every class,
+    no similar classes, unmapped GT dropped, the devkit's pedestrian-heading step is
+    not applied).  ``overrides`` set other fields."""
+    levels = tuple(getattr(metric, 'levels', KITTI_DIFFICULTIES)) or OVERALL_DIFFICULTY
+    level = next((lv for lv in levels if lv.name == level_name), levels[-1])
+    rope = type(metric).__name__ == 'Rope3DMetric'
+    classes = list(metric.classes) if getattr(metric, 'classes', None) else None
+    if classes is None and getattr(metric, 'class_merge', None):
+        classes = list(metric.class_merge)
+    iou = getattr(metric, 'iou_thresholds', None)
+    iou = dict(DEFAULT_IOU) if iou is None else iou
+    if isinstance(iou, Mapping) or classes or not np.isscalar(iou) and \
+            isinstance(list(iou)[0], Mapping):
+        iou = _first_setting(iou, classes or [])
+    roi = metric._roi() if hasattr(metric, '_roi') else None
+    kw = dict(classes=classes,
+              iou_thresholds=iou,
+              level=level,
+              metric=getattr(metric, 'metric', 'R40'),
+              similar_classes={} if rope else getattr(metric, 'similar_classes', None),
+              class_merge=getattr(metric, 'class_merge', None),
+              drop_unmapped_gt=rope,
+              max_distance=getattr(metric, 'max_distance', None),
+              roi=roi,
+              bbox_source=getattr(metric, 'bbox_source', 'auto'),
+              device=getattr(metric, 'device', 'auto'))
+    kw.update(overrides)
+    return AnalysisProtocol(**kw)
+
+
+# ------------------------------------------------------------------------ predictions
+def _np(x) -> np.ndarray:
+    if hasattr(x, 'tensor'):
+        x = x.tensor
+    if hasattr(x, 'detach'):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def _keys(obj) -> List[str]:
+    if isinstance(obj, Mapping):
+        return list(obj.keys())
+    return list(obj.keys()) if hasattr(obj, 'keys') else []
+
+
+def _get(obj, key, default=None):
+    if obj is None:
+        return default
+    if isinstance(obj, Mapping):
+        return obj.get(key, default)
+    return getattr(obj, key, default)
+
+
+def depth_candidate_names(keys) -> List[str]:
+    """Depth candidates among field names: ``depth_*`` except ``depth_log_var``."""
+    return sorted(k for k in keys if str(k).startswith('depth_') and k != 'depth_log_var')
+
+
+def prediction_record(sample) -> dict:
+    """One model output (``Det3DDataSample`` or dict with ``sample_idx``,
+    ``pred_instances_3d``, optionally ``pred_instances``) as numpy arrays:
+    ``sample_idx``, ``bboxes_3d`` (N, 7), ``scores_3d``, ``labels_3d``, ``bboxes``
+    (N, 4, when present) and ``candidates`` ``{name: (N,)}`` (see
+    :func:`depth_candidate_names`; fields of another length are skipped)."""
+    meta = getattr(sample, 'metainfo', None) or {}
+    idx = _get(sample, 'sample_idx', None)
+    if idx is None:
+        idx = meta.get('sample_idx')
+    p3 = _get(sample, 'pred_instances_3d')
+    if p3 is None:
+        raise ValueError(f'sample {idx!r}: pred_instances_3d missing')
+    boxes = _np(_get(p3, 'bboxes_3d')).astype(np.float64)
+    boxes = boxes.reshape(len(boxes), -1)[:, :7] if boxes.size else np.zeros((0, 7))
+    n = len(boxes)
+    rec = dict(sample_idx=idx, bboxes_3d=boxes,
+               scores_3d=_np(_get(p3, 'scores_3d')).astype(np.float64).reshape(-1),
+               labels_3d=_np(_get(p3, 'labels_3d')).astype(np.int64).reshape(-1),
+               candidates={})
+    for name in depth_candidate_names(_keys(p3)):
+        v = _np(_get(p3, name)).astype(np.float64).reshape(-1)
+        if len(v) == n:
+            rec['candidates'][name] = v
+    p2 = _get(sample, 'pred_instances')
+    if p2 is not None and _get(p2, 'bboxes') is not None:
+        rec['bboxes'] = _np(_get(p2, 'bboxes')).astype(np.float64).reshape(-1, 4)
+    return rec
+
+
+@dataclass
+class AnalysisInput:
+    """Protocol-filtered GT and detection annos of the evaluated frames; detection
+    annos also hold the depth candidates as ``(N,)`` arrays under their names."""
+    gts: List[dict]
+    dts: List[dict]
+    cam2imgs: List[Optional[np.ndarray]]
+    names: List[str]
+    classes: List[str]
+
+
+def prepare_annos(records: Sequence[Mapping], ann_file: str,
+                  protocol: AnalysisProtocol,
+                  dataset_classes: Optional[Sequence[str]] = None) -> AnalysisInput:
+    """GT of ``ann_file`` and detection annos of :func:`prediction_record` outputs,
+    after the protocol (as ``RoadsideKittiMetric`` collects them)."""
+    meta_classes, frames = load_info_frames(ann_file)
+    ds_classes = list(dataset_classes) if dataset_classes else meta_classes
+    gts, dts, cams, names = [], [], [], []
+    seen = set()
+    for r in records:
+        idx = r['sample_idx']
+        if idx not in frames:
+            raise KeyError(f'prediction for sample_idx {idx!r} has no frame in {ann_file}')
+        if idx in seen:
+            raise ValueError(f'two predictions for sample_idx {idx!r}')
+        seen.add(idx)
+        info = frames[idx]
+        where = f'{ann_file}: frame {idx!r}'
+        pred_2d = {'bboxes': r['bboxes']} if r.get('bboxes') is not None else None
+        dt = predictions_to_annos(dict(bboxes_3d=r['bboxes_3d'], scores_3d=r['scores_3d'],
+                                       labels_3d=r['labels_3d']), pred_2d, ds_classes,
+                                  info.cam2img, info.img_shape, protocol.bbox_source, where)
+        for name, v in (r.get('candidates') or {}).items():
+            dt[name] = np.asarray(v, dtype=np.float64).reshape(-1)
+        gts.append(info.annos)
+        dts.append(dt)
+        cams.append(info.cam2img)
+        names.append(where)
+    fxs = [c[0, 0] if c is not None else None for c in cams]
+    gts, dts, _ = apply_protocol(gts, dts, protocol.class_merge, protocol.drop_unmapped_gt,
+                                 protocol.roi, fxs, protocol.max_distance, names)
+    classes = list(protocol.classes) if protocol.classes else (
+        list(protocol.class_merge) if protocol.class_merge else ds_classes)
+    return AnalysisInput(gts, dts, cams, names, classes)
+
+
+# --------------------------------------------------------------------------- matching
+def match_frame(gt: Mapping, dt: Mapping, classes: Sequence[str],
+                iou_thr: float = 0.5) -> np.ndarray:
+    """Greedy per-class matching of one frame by 2D IoU.
+
+    Per class (names compared case-insensitively), the detections in descending
+    score order (stable) each take the still unmatched GT of that class with the
+    highest 2D IoU, when it is ``>= iou_thr``.
+
+    Returns:
+        (M,) int64: the GT index of each detection, -1 when unmatched.
+    """
+    dt_names = np.char.lower(np.asarray(dt['name'], dtype=str).reshape(-1))
+    gt_names = np.char.lower(np.asarray(gt['name'], dtype=str).reshape(-1))
+    out = np.full(len(dt_names), -1, dtype=np.int64)
+    if not len(dt_names) or not len(gt_names):
+        return out
+    dt_box = np.asarray(dt['bbox'], dtype=np.float64).reshape(-1, 4)
+    gt_box = np.asarray(gt['bbox'], dtype=np.float64).reshape(-1, 4)
+    scores = np.asarray(dt['score'], dtype=np.float64).reshape(-1)
+    for cls in classes:
+        di = np.nonzero(dt_names == cls.lower())[0]
+        gi = np.nonzero(gt_names == cls.lower())[0]
+        if not len(di) or not len(gi):
+            continue
+        di = di[np.argsort(-scores[di], kind='stable')]
+        iou = image_box_overlap(dt_box[di], gt_box[gi], -1)
+        free = np.ones(len(gi), dtype=bool)
+        for r, d in enumerate(di):
+            cand = np.where(free, iou[r], -np.inf)
+            j = int(np.argmax(cand))
+            if free[j] and cand[j] >= iou_thr:
+                out[d] = gi[j]
+                free[j] = False
+    return out
+
+
+def match_frames(gts: Sequence[Mapping], dts: Sequence[Mapping], classes: Sequence[str],
+                 iou_thr: float = 0.5) -> List[np.ndarray]:
+    """:func:`match_frame` for every frame."""
+    if len(gts) != len(dts):
+        raise ValueError(f'{len(gts)} GT frames but {len(dts)} detection frames')
+    return [match_frame(g, d, classes, iou_thr) for g, d in zip(gts, dts)]
+
+
+# ------------------------------------------------------------------------- geometry
+def _gravity(annos: Mapping) -> np.ndarray:
+    loc = np.asarray(annos['location'], dtype=np.float64).reshape(-1, 3).copy()
+    h = np.asarray(annos['dimensions'], dtype=np.float64).reshape(-1, 3)[:, 1]
+    loc[:, 1] -= h / 2
+    return loc
+
+
+def _project(points: np.ndarray, cam2img: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``(uv, w)``: pixels and homogeneous depth (:func:`monogae.ground.project_points`)."""
+    from monogae.ground.camera import project_points
+    return project_points(points, cam2img)
+
+
+def _backproject(uv: np.ndarray, w: np.ndarray, cam2img: np.ndarray) -> np.ndarray:
+    """``(u, v)`` at homogeneous depth ``w`` -> camera points, with mmdet3d's
+    ``points_img2cam`` (the model's decoding)."""
+    import torch
+    from mmdet3d.structures import points_img2cam
+    if len(uv) == 0:
+        return np.zeros((0, 3))
+    pts = torch.from_numpy(np.concatenate([uv, w[:, None]], 1).astype(np.float64))
+    return points_img2cam(pts, torch.from_numpy(np.asarray(cam2img, np.float64))).numpy()
+
+
+def _need_cam(cam2img, where):
+    if cam2img is None:
+        raise ValueError(f'{where}: the frame has no cam2img (needed for projected '
+                         'centres and the oracle)')
+    return np.asarray(cam2img, dtype=np.float64)
+
+
+def _distance(annos: Mapping) -> np.ndarray:
+    loc = np.asarray(annos['location'], dtype=np.float64).reshape(-1, 3)
+    return np.hypot(loc[:, 0], loc[:, 2])
+
+
+# ------------------------------------------------------------------------ statistics
+def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
+                matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
+                classes: Sequence[str], stats_level: Optional[DifficultyLevel] = None,
+                names: Optional[Sequence[str]] = None) -> dict:
+    """One row per GT object of the evaluated classes (and the unmatched predictions).
+
+    Returns a dict of arrays over the GT objects: ``cls``, ``frame``, ``gt_index``,
+    ``dt_index`` (-1 unmatched), ``matched``, ``counted`` (valid at ``stats_level``),
+    ``distance``, ``gt_depth``/``pred_depth`` (z of the gravity centre), ``gt_dims``/
+    ``pred_dims`` (K, 3) ``(l, h, w)``, ``gt_ry``/``pred_ry``, ``gt_uv``/``pred_uv``
+    (K, 2) projected gravity centres; ``candidates`` ``{name: (K,)}`` (NaN where
+    unmatched or absent); prediction values are NaN for unmatched GT.  ``unmatched_pred``
+    holds ``cls`` and ``distance`` (their own) of the unmatched predictions of the
+    evaluated classes.
+    """
+    cls_lc = {c.lower(): c for c in classes}
+    cand_names = sorted({k for d in dts for k in depth_candidate_names(d.keys())})
+    rows: Dict[str, list] = {k: [] for k in (
+        'cls', 'frame', 'gt_index', 'dt_index', 'matched', 'counted', 'distance',
+        'gt_depth', 'pred_depth', 'gt_dims', 'pred_dims', 'gt_ry', 'pred_ry', 'gt_uv',
+        'pred_uv', 'score')}
+    cand_rows: Dict[str, list] = {k: [] for k in cand_names}
+    fp_cls, fp_dist = [], []
+    for i, (g, d, m) in enumerate(zip(gts, dts, matches)):
+        where = names[i] if names else f'frame {i}'
+        g_names = np.asarray(g['name'], dtype=str).reshape(-1)
+        d_names = np.asarray(d['name'], dtype=str).reshape(-1)
+        g_lc, d_lc = np.char.lower(g_names), np.char.lower(d_names)
+        keep = np.array([n in cls_lc for n in g_lc], dtype=bool)
+        counted = keep.copy()
+        if stats_level is not None and len(g_lc):
+            valid = np.zeros(len(g_lc), dtype=bool)
+            for c in classes:
+                ig, _ = clean_data(g_lc, np.asarray(g['bbox'], np.float64).reshape(-1, 4),
+                                   np.asarray(g['occluded'], np.float64).reshape(-1),
+                                   np.asarray(g['truncated'], np.float64).reshape(-1),
+                                   d_lc, np.asarray(d['bbox'], np.float64).reshape(-1, 4),
+                                   c, stats_level, ())
+                valid |= ig == 0
+            counted &= valid
+        gt_of_dt = np.asarray(m, dtype=np.int64).reshape(-1)
+        dt_of_gt = np.full(len(g_lc), -1, dtype=np.int64)
+        for k, j in enumerate(gt_of_dt):
+            if j >= 0:
+                dt_of_gt[j] = k
+        # unmatched predictions of evaluated classes (and not matched to uncounted GT)
+        if len(d_lc):
+            d_dist = _distance(d)
+            for k in range(len(d_lc)):
+                if d_lc[k] in cls_lc and gt_of_dt[k] < 0:
+                    fp_cls.append(cls_lc[d_lc[k]])
+                    fp_dist.append(d_dist[k])
+        gi = np.nonzero(keep)[0]
+        if not len(gi):
+            continue
+        cam = _need_cam(cam2imgs[i], where)
+        g_uv, _ = _project(_gravity(g)[gi], cam)
+        d_uv = np.full((len(d_lc), 2), np.nan)
+        if len(d_lc):
+            d_uv, _ = _project(_gravity(d), cam)
+        g_loc = np.asarray(g['location'], np.float64).reshape(-1, 3)
+        g_dim = np.asarray(g['dimensions'], np.float64).reshape(-1, 3)
+        g_ry = np.asarray(g['rotation_y'], np.float64).reshape(-1)
+        d_loc = np.asarray(d['location'], np.float64).reshape(-1, 3)
+        d_dim = np.asarray(d['dimensions'], np.float64).reshape(-1, 3)
+        d_ry = np.asarray(d['rotation_y'], np.float64).reshape(-1)
+        d_score = np.asarray(d['score'], np.float64).reshape(-1)
+        dist = _distance(g)
+        for r, j in enumerate(gi):
+            k = dt_of_gt[j]
+            hit = k >= 0
+            rows['cls'].append(cls_lc[g_lc[j]])
+            rows['frame'].append(i)
+            rows['gt_index'].append(j)
+            rows['dt_index'].append(k)
+            rows['matched'].append(hit)
+            rows['counted'].append(bool(counted[j]))
+            rows['distance'].append(dist[j])
+            rows['gt_depth'].append(g_loc[j, 2])
+            rows['gt_dims'].append(g_dim[j])
+            rows['gt_ry'].append(g_ry[j])
+            rows['gt_uv'].append(g_uv[r])
+            rows['pred_depth'].append(d_loc[k, 2] if hit else np.nan)
+            rows['pred_dims'].append(d_dim[k] if hit else np.full(3, np.nan))
+            rows['pred_ry'].append(d_ry[k] if hit else np.nan)
+            rows['pred_uv'].append(d_uv[k] if hit else np.full(2, np.nan))
+            rows['score'].append(d_score[k] if hit else np.nan)
+            for name in cand_names:
+                v = np.asarray(d[name], np.float64).reshape(-1) if name in d else None
+                cand_rows[name].append(v[k] if hit and v is not None else np.nan)
+    n = len(rows['cls'])
+    out = dict(
+        cls=np.array(rows['cls'], dtype=str) if n else np.array([], dtype='<U1'),
+        frame=np.array(rows['frame'], dtype=np.int64),
+        gt_index=np.array(rows['gt_index'], dtype=np.int64),
+        dt_index=np.array(rows['dt_index'], dtype=np.int64),
+        matched=np.array(rows['matched'], dtype=bool),
+        counted=np.array(rows['counted'], dtype=bool),
+        distance=np.array(rows['distance'], dtype=np.float64),
+        gt_depth=np.array(rows['gt_depth'], dtype=np.float64),
+        pred_depth=np.array(rows['pred_depth'], dtype=np.float64),
+        gt_dims=np.array(rows['gt_dims'], dtype=np.float64).reshape(n, 3),
+        pred_dims=np.array(rows['pred_dims'], dtype=np.float64).reshape(n, 3),
+        gt_ry=np.array(rows['gt_ry'], dtype=np.float64),
+        pred_ry=np.array(rows['pred_ry'], dtype=np.float64),
+        gt_uv=np.array(rows['gt_uv'], dtype=np.float64).reshape(n, 2),
+        pred_uv=np.array(rows['pred_uv'], dtype=np.float64).reshape(n, 2),
+        score=np.array(rows['score'], dtype=np.float64),
+        candidates={k: np.array(v, dtype=np.float64) for k, v in cand_rows.items()},
+        unmatched_pred=dict(cls=np.array(fp_cls, dtype=str) if fp_cls else
+                            np.array([], dtype='<U1'),
+                            distance=np.array(fp_dist, dtype=np.float64)))
+    return out
+
+
+def bin_label(lo: float, hi: float) -> str:
+    """``'0-30'``, ..., ``'>90'`` (an open last bin)."""
+    if math.isinf(hi):
+        return f'>{lo:g}'
+    return f'{lo:g}-{hi:g}'
+
+
+def _median(x: np.ndarray) -> Optional[float]:
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if len(x) else None
+
+
+def _frac(mask: np.ndarray, n: int) -> Optional[float]:
+    return float(np.count_nonzero(mask)) / n if n else None
+
+
+def _depth_stats(pred: np.ndarray, gt: np.ndarray) -> dict:
+    ok = np.isfinite(pred)
+    err = pred[ok] - gt[ok]
+    return dict(n=int(ok.sum()),
+                abs_median_m=_median(np.abs(err)),
+                rel_median_pct=_median(100.0 * np.abs(err) / np.abs(gt[ok])),
+                bias_median_m=_median(err))
+
+
+def heading_errors_deg(pred_ry: np.ndarray, gt_ry: np.ndarray) -> Tuple[np.ndarray,
+                                                                        np.ndarray]:
+    """``(e, e180)``: ``|wrap(pred - gt)|`` in [0, 180] deg and ``min(e, 180 - e)``
+    in [0, 90] (the error modulo 180 deg)."""
+    e = np.degrees(np.abs(wrap_angle(np.asarray(pred_ry) - np.asarray(gt_ry))))
+    return e, np.minimum(e, 180.0 - e)
+
+
+def _cell_stats(t: dict, sel: np.ndarray, n_unmatched_pred: int,
+                heading_thr: float = 30.0) -> dict:
+    m = sel & t['matched']
+    n_gt, n_m = int(sel.sum()), int(m.sum())
+    out = dict(n_gt=n_gt, n_matched=n_m, n_unmatched_gt=n_gt - n_m,
+               recall=(n_m / n_gt) if n_gt else None,
+               n_unmatched_pred=int(n_unmatched_pred))
+    d = _depth_stats(t['pred_depth'][m], t['gt_depth'][m])
+    out.update(depth_abs_median_m=d['abs_median_m'], depth_rel_median_pct=d['rel_median_pct'],
+               depth_bias_median_m=d['bias_median_m'])
+    dim_err = t['pred_dims'][m] - t['gt_dims'][m]
+    out['size_abs_median_m'] = dict(zip(('l', 'h', 'w'), (
+        _median(np.abs(dim_err[:, k])) for k in range(3))))
+    out['size_rel_median_pct'] = _median(
+        100.0 * (np.abs(dim_err) / np.abs(t['gt_dims'][m])).mean(1)) if n_m else None
+    e, e180 = heading_errors_deg(t['pred_ry'][m], t['gt_ry'][m])
+    out.update(heading_median_deg=_median(e), heading_gt30_frac=_frac(e > heading_thr, n_m),
+               heading_mod180_median_deg=_median(e180),
+               heading_mod180_gt30_frac=_frac(e180 > heading_thr, n_m))
+    out['center_median_px'] = _median(np.linalg.norm(t['pred_uv'][m] - t['gt_uv'][m],
+                                                     axis=1)) if n_m else None
+    out['candidates'] = {k: _depth_stats(v[m], t['gt_depth'][m])
+                         for k, v in t['candidates'].items()}
+    return out
+
+
+def error_statistics(table: Mapping, classes: Sequence[str],
+                     bins: Sequence[Tuple[float, float]] = DISTANCE_BINS) -> dict:
+    """``{cls: {bin label: stats, 'all': stats}}`` of an :func:`error_table`
+    (counted GT only).  Stats: ``n_gt``, ``n_matched``, ``n_unmatched_gt``, ``recall``
+    (matched / GT), ``n_unmatched_pred``, ``depth_abs_median_m``,
+    ``depth_rel_median_pct``, ``depth_bias_median_m`` (median of pred - GT),
+    ``size_abs_median_m`` ``{l, h, w}``, ``size_rel_median_pct`` (median over objects
+    of the mean relative error of l, h, w), ``heading_median_deg``,
+    ``heading_gt30_frac``, ``heading_mod180_median_deg``, ``heading_mod180_gt30_frac``,
+    ``center_median_px`` and ``candidates`` ``{name: {n, abs_median_m,
+    rel_median_pct, bias_median_m}}``; medians are None without matched objects."""
+    out = {}
+    fp = table['unmatched_pred']
+    for cls in classes:
+        c_sel = (table['cls'] == cls) & table['counted']
+        c_fp = fp['cls'] == cls
+        per = {}
+        for lo, hi in bins:
+            sel = c_sel & (table['distance'] >= lo) & (table['distance'] < hi)
+            n_fp = int((c_fp & (fp['distance'] >= lo) & (fp['distance'] < hi)).sum())
+            per[bin_label(lo, hi)] = _cell_stats(table, sel, n_fp)
+        per['all'] = _cell_stats(table, c_sel, int(c_fp.sum()))
+        out[cls] = per
+    return out
+
+
+# --------------------------------------------------------------------------- oracle
+def oracle_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
+                 matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
+                 replace: Sequence[str], names: Optional[Sequence[str]] = None) -> List[dict]:
+    """Detection annos whose matched predictions take the GT's ``replace`` fields
+    (any of ``'depth'``, ``'center'``, ``'size'``, ``'heading'``; module doc);
+    unmatched predictions and 2D boxes are unchanged."""
+    replace = set(replace)
+    bad = replace - set(_FIELDS)
+    if bad:
+        raise ValueError(f'unknown oracle fields {sorted(bad)}, expected {_FIELDS}')
+    out = []
+    for i, (g, d, m) in enumerate(zip(gts, dts, matches)):
+        d2 = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+        m = np.asarray(m, dtype=np.int64).reshape(-1)
+        k = np.nonzero(m >= 0)[0]
+        if not len(k) or not replace:
+            out.append(d2)
+            continue
+        j = m[k]
+        cam = _need_cam(cam2imgs[i], names[i] if names else f'frame {i}')
+        d_loc = np.asarray(d['location'], np.float64).reshape(-1, 3)
+        d_dim = np.asarray(d['dimensions'], np.float64).reshape(-1, 3)
+        d_ry = np.asarray(d['rotation_y'], np.float64).reshape(-1)
+        g_dim = np.asarray(g['dimensions'], np.float64).reshape(-1, 3)
+        g_ry = np.asarray(g['rotation_y'], np.float64).reshape(-1)
+        p_uv, p_w = _project(_gravity(d)[k], cam)
+        g_uv, g_w = _project(_gravity(g)[j], cam)
+        uv = g_uv if 'center' in replace else p_uv
+        w = g_w if 'depth' in replace else p_w
+        gc = _backproject(uv, w, cam)
+        dims = g_dim[j] if 'size' in replace else d_dim[k]
+        if 'heading' in replace:
+            ry = g_ry[j]
+        else:  # keep the predicted observation angle along the new ray
+            alpha = d_ry[k] - np.arctan2(d_loc[k, 0], d_loc[k, 2])
+            ry = wrap_angle(alpha + np.arctan2(gc[:, 0], gc[:, 2]))
+        loc = gc.copy()
+        loc[:, 1] += dims[:, 1] / 2
+        d2['location'] = d_loc.copy()
+        d2['location'][k] = loc
+        d2['dimensions'] = d_dim.copy()
+        d2['dimensions'][k] = dims
+        d2['rotation_y'] = d_ry.copy()
+        d2['rotation_y'][k] = ry
+        d2['alpha'] = wrap_angle(d2['rotation_y'] - np.arctan2(d2['location'][:, 0],
+                                                               d2['location'][:, 2]))
+        out.append(d2)
+    return out
+
+
+def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
+              matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
+              classes: Sequence[str], protocol: AnalysisProtocol,
+              rows: Mapping[str, Sequence[str]] = ORACLE_ROWS,
+              names: Optional[Sequence[str]] = None) -> dict:
+    """``{row: {cls: {'AP3D': AP, 'APBEV': AP}}}`` (percent, |R40 by default, at
+    ``protocol.level``, the protocol's IoU thresholds; ``evaluate_kitti``, the code of
+    ``RoadsideKittiMetric``) for each oracle row (:data:`ORACLE_ROWS`)."""
+    key_ap = 'AP40' if protocol.metric == 'R40' else 'AP11'
+    iou = _first_setting(protocol.iou_thresholds, classes)
+    mo = parse_iou_settings(iou, classes)[0]  # (3, C): bbox, bev, 3d
+    out = {}
+    for row, fields in rows.items():
+        d = oracle_annos(gts, dts, matches, cam2imgs, fields, names) if fields else dts
+        _, raw = evaluate_kitti(gts, d, classes, iou, metric=protocol.metric,
+                                difficulties=(protocol.level, ), eval_types=('bev', '3d'),
+                                similar_classes=protocol.similar_classes,
+                                device=protocol.device)
+        out[row] = {cls: dict(AP3D=float(raw[key_ap]['3d'][c, 0, 0]),
+                              APBEV=float(raw[key_ap]['bev'][c, 0, 0]))
+                    for c, cls in enumerate(classes)}
+    return dict(rows=out, iou_3d={cls: float(mo[2, c]) for c, cls in enumerate(classes)},
+                iou_bev={cls: float(mo[1, c]) for c, cls in enumerate(classes)})
+
+
+# ---------------------------------------------------------------------------- driver
+def analyze(gts: Sequence[Mapping], dts: Sequence[Mapping],
+            cam2imgs: Sequence[Optional[np.ndarray]], classes: Sequence[str],
+            protocol: Optional[AnalysisProtocol] = None,
+            names: Optional[Sequence[str]] = None, oracle: bool = True) -> dict:
+    """Matching, statistics and the oracle table; a JSON-ready dict:
+
+    ``classes``, ``frames``, ``match_iou``, ``stats_level``, ``distance_bins``
+    (``[lo, hi]``, ``hi`` None for the open bin), ``bin_labels``,
+    ``depth_candidates``, ``errors`` (:func:`error_statistics`) and ``oracle``
+    (``metric`` e.g. ``'AP3D_R40_moderate'``, ``level``, ``iou_3d``, ``iou_bev``,
+    ``rows`` from :func:`oracle_ap`, ``replaced`` = the fields of each row,
+    ``n_matched`` per class).
+    """
+    protocol = protocol or AnalysisProtocol()
+    classes = list(classes)
+    matches = match_frames(gts, dts, classes, protocol.match_iou)
+    table = error_table(gts, dts, matches, cam2imgs, classes, protocol.stats_level, names)
+    res = dict(
+        classes=classes, frames=len(gts), match_iou=float(protocol.match_iou),
+        stats_level=protocol.stats_level.name if protocol.stats_level else 'all',
+        distance_bins=[[float(lo), None if math.isinf(hi) else float(hi)]
+                       for lo, hi in protocol.bins],
+        bin_labels=[bin_label(lo, hi) for lo, hi in protocol.bins] + ['all'],
+        depth_candidates=sorted(table['candidates']),
+        errors=error_statistics(table, classes, protocol.bins))
+    if oracle:
+        o = oracle_ap(gts, dts, matches, cam2imgs, classes, protocol, names=names)
+        o.update(metric=f'AP3D_{protocol.metric}_{protocol.level.name}',
+                 level=protocol.level.name,
+                 replaced={k: list(v) for k, v in ORACLE_ROWS.items()},
+                 n_matched=_matched_per_class(dts, matches, classes))
+        res['oracle'] = o
+    return json_safe(res)
+
+
+def _matched_per_class(dts, matches, classes) -> Dict[str, int]:
+    """Matched predictions per class (every GT of the class, counted or not)."""
+    out = {c: 0 for c in classes}
+    for d, m in zip(dts, matches):
+        names = np.char.lower(np.asarray(d['name'], dtype=str).reshape(-1))
+        hit = np.asarray(m).reshape(-1) >= 0
+        for c in classes:
+            out[c] += int((hit & (names == c.lower())).sum())
+    return out
+
+
+def json_safe(x):
+    """Nested dicts/lists of numpy values -> plain Python (NaN/inf -> None)."""
+    if isinstance(x, Mapping):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    if isinstance(x, (np.integer, )):
+        return int(x)
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+# ------------------------------------------------------------------------- printing
+def _f(v, fmt='.2f', width=7) -> str:
+    if v is None:
+        return f'{"-":>{width}}'
+    sign, fmt = ('+', fmt[1:]) if fmt.startswith('+') else ('', fmt)
+    return f'{v:{sign}{width}{fmt}}'
+
+
+def _pct(frac, fmt='.1f', width=7) -> str:
+    """A fraction as a right-aligned percentage, '-' for None."""
+    return f'{"-":>{width}}' if frac is None else f'{f"{100.0 * frac:{fmt}}%":>{width}}'
+
+
+def format_error_tables(res: Mapping) -> str:
+    """The class x distance tables of :func:`analyze` (detection and depth; size,
+    heading and centre; depth candidates when the model has any)."""
+    labels = res['bin_labels']
+    classes = res['classes']
+    cw = max([5] + [len(c) for c in classes]) + 1
+    lines = [f'Errors of matched predictions (2D IoU >= {res["match_iou"]:.2f}, greedy by '
+             f'score, per class; GT: {res["stats_level"]}; distance = hypot(x, z) of the '
+             f'GT bottom centre, m; {res["frames"]} frames)', '',
+             'Detection and depth (depth = z of the gravity centre; bias = median of '
+             'pred - GT)']
+    head = (f'{"Class":<{cw}}{"Dist":>7}{"GT":>6}{"match":>6}{"miss":>6}{"recall":>7}'
+            f'{"unm.pred":>9}{"|dz| m":>8}{"|dz| %":>8}{"bias m":>8}')
+    lines += [head, '-' * len(head)]
+    for cls in classes:
+        for lab in labels:
+            s = res['errors'][cls][lab]
+            lines.append(f'{cls:<{cw}}{lab:>7}{s["n_gt"]:6d}{s["n_matched"]:6d}'
+                         f'{s["n_unmatched_gt"]:6d}{_pct(s["recall"], ".1f", 7)}'
+                         f'{s["n_unmatched_pred"]:9d}{_f(s["depth_abs_median_m"], ".2f", 8)}'
+                         f'{_f(s["depth_rel_median_pct"], ".1f", 8)}'
+                         f'{_f(s["depth_bias_median_m"], "+.2f", 8)}')
+    lines += ['', 'Size, heading, projected centre (medians; heading % 180: the error '
+              'modulo 180 deg; >30: fraction above 30 deg)']
+    head = (f'{"Class":<{cw}}{"Dist":>7}{"match":>6}{"|dl| m":>8}{"|dh| m":>8}{"|dw| m":>8}'
+            f'{"size %":>8}{"head deg":>9}{">30":>6}{"%180 deg":>9}{">30":>6}{"ctr px":>8}')
+    lines += [head, '-' * len(head)]
+    for cls in classes:
+        for lab in labels:
+            s = res['errors'][cls][lab]
+            sz = s['size_abs_median_m']
+            lines.append(f'{cls:<{cw}}{lab:>7}{s["n_matched"]:6d}{_f(sz["l"], ".2f", 8)}'
+                         f'{_f(sz["h"], ".2f", 8)}{_f(sz["w"], ".2f", 8)}'
+                         f'{_f(s["size_rel_median_pct"], ".1f", 8)}'
+                         f'{_f(s["heading_median_deg"], ".1f", 9)}'
+                         f'{_pct(s["heading_gt30_frac"], ".0f", 6)}'
+                         f'{_f(s["heading_mod180_median_deg"], ".1f", 9)}'
+                         f'{_pct(s["heading_mod180_gt30_frac"], ".0f", 6)}'
+                         f'{_f(s["center_median_px"], ".1f", 8)}')
+    cands = res.get('depth_candidates') or []
+    if cands:
+        lines += ['', 'Depth candidates (|dz| m / |dz| % / bias m of each candidate, '
+                  'matched predictions)']
+        cwid = max(22, max(len(c) for c in cands) + 2)
+        head = f'{"Class":<{cw}}{"Dist":>7}{"final":>{cwid}}' + ''.join(
+            f'{c:>{cwid}}' for c in cands)
+        lines += [head, '-' * len(head)]
+        for cls in classes:
+            for lab in labels:
+                s = res['errors'][cls][lab]
+
+                def cell(a, r, b):
+                    if a is None:
+                        return f'{"-":>{cwid}}'
+                    return f'{f"{a:.2f} / {r:.1f} / {b:+.2f}":>{cwid}}'
+                row = f'{cls:<{cw}}{lab:>7}' + cell(s['depth_abs_median_m'],
+                                                    s['depth_rel_median_pct'],
+                                                    s['depth_bias_median_m'])
+                for c in cands:
+                    cs = s['candidates'].get(c) or {}
+                    row += cell(cs.get('abs_median_m'), cs.get('rel_median_pct'),
+                                cs.get('bias_median_m'))
+                lines.append(row)
+    return '\n'.join(lines) + '\n'
+
+
+_ROW_NAMES = {'none': 'none (model)', 'depth': 'depth', 'center': 'projected centre',
+              'size': '3D size', 'heading': 'heading', 'all': 'all'}
+
+
+def format_oracle_table(res: Mapping) -> str:
+    """The oracle table of :func:`analyze` (AP3D and APBEV per class)."""
+    o = res['oracle']
+    classes = res['classes']
+    metric = o['metric'].split('_')[1]
+    thr = ', '.join(f'{c} {o["iou_3d"][c]:.2f}' for c in classes)
+    cw = max([9] + [len(c) + 2 for c in classes])
+    lines = [f'Oracle (MonoDLE): AP|{metric} {o["level"]} when the matched predictions '
+             f'take the GT value (3D IoU: {thr}; matched: ' +
+             ', '.join(f'{c} {o["n_matched"][c]}' for c in classes) + ')']
+    first = 18
+    g = cw * len(classes)
+    lines.append(f'{"":<{first}}{"AP3D":>{g}}  {"APBEV":>{g}}')
+    head = f'{"GT replaces":<{first}}' + ''.join(f'{c:>{cw}}' for c in classes) + '  ' + \
+        ''.join(f'{c:>{cw}}' for c in classes)
+    lines += [head, '-' * len(head)]
+    for row, per in o['rows'].items():
+        lines.append(f'{_ROW_NAMES.get(row, row):<{first}}' +
+                     ''.join(_f(per[c]['AP3D'], '.2f', cw) for c in classes) + '  ' +
+                     ''.join(_f(per[c]['APBEV'], '.2f', cw) for c in classes))
+    return '\n'.join(lines) + '\n'

@@ -1,0 +1,340 @@
+"""Error analysis (issue 13): matching, per-bin statistics, the oracle table and
+tools/analyze_errors.py end to end."""
+import importlib.util
+import json
+import math
+import os.path as osp
+
+import numpy as np
+import pytest
+
+from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze,
+                                               depth_candidate_names,
+                                               format_error_tables,
+                                               format_oracle_table,
+                                               heading_errors_deg, match_frame,
+                                               oracle_annos, prediction_record,
+                                               prepare_annos, protocol_from_metric)
+from monogae.evaluation.info_io import project_boxes_2d
+from monogae.evaluation.metrics import RoadsideKittiMetric
+from test_eval_info_io import (CLASSES, K, IMG, gt_as_predictions,
+                               make_frames, write_info)
+
+ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
+
+
+def annos(names, bbox=None, boxes3d=None, score=None, **extra):
+    """Annos of one frame from names, 2D boxes and/or 3D boxes (bottom centre)."""
+    n = len(names)
+    b3 = np.zeros((n, 7)) if boxes3d is None else np.asarray(boxes3d, float).reshape(n, 7)
+    b2 = project_boxes_2d(b3, K, IMG) if bbox is None else np.asarray(bbox, float)
+    out = dict(name=np.array(names, dtype=str), truncated=np.zeros(n), occluded=np.zeros(n),
+               alpha=b3[:, 6] - np.arctan2(b3[:, 0], b3[:, 2]), bbox=b2.reshape(n, 4),
+               dimensions=b3[:, 3:6], location=b3[:, :3], rotation_y=b3[:, 6],
+               score=np.zeros(n) if score is None else np.asarray(score, float))
+    out.update(extra)
+    return out
+
+
+# ---------------------------------------------------------------------- matching
+def test_match_greedy_by_score_per_class_and_iou_threshold():
+    box = lambda x1, x2: [x1, 0, x2, 10]  # noqa: E731  (IoU = 1D overlap ratio)
+    gt = annos(['Car', 'Car', 'Pedestrian'],
+               bbox=[box(0, 100), box(0, 700 / 6), box(200, 300)])
+    # d0 (score .6): IoU .9 with car 0, .77 with car 1; d1 (.9): .7 with car 0, .6 with
+    # car 1; d2 a Pedestrian exactly on car 0; d3 a Pedestrian with IoU .5 exactly
+    dt = annos(['Car', 'Car', 'Pedestrian', 'Pedestrian'],
+               bbox=[box(0, 90), box(0, 70), box(0, 100), box(200, 250)],
+               score=[0.6, 0.9, 0.95, 0.5])
+    m = match_frame(gt, dt, CLASSES, 0.5)
+    # by score: d1 first takes its best (car 0), d0 gets car 1; by list order d0 would
+    # have taken car 0
+    assert m.tolist() == [1, 0, -1, 2]
+    assert match_frame(gt, dt, CLASSES, 0.51).tolist() == [1, 0, -1, -1]
+    assert match_frame(gt, dt, ['Car'], 0.5).tolist() == [1, 0, -1, -1]
+    # names are compared case-insensitively; no GT / no detections
+    dt_lc = dict(dt, name=np.char.lower(dt['name']))
+    assert match_frame(gt, dt_lc, CLASSES).tolist() == [1, 0, -1, 2]
+    empty = annos([], bbox=np.zeros((0, 4)))
+    assert match_frame(empty, dt, CLASSES).tolist() == [-1] * 4
+    assert match_frame(gt, empty, CLASSES).tolist() == []
+
+
+# -------------------------------------------------------------------- statistics
+def test_heading_error_modulo_180():
+    e, e180 = heading_errors_deg(np.array([math.pi - 0.1, 0.2, -3.1, math.pi]),
+                                 np.array([0.0, 0.0, 3.1, 0.0]))
+    np.testing.assert_allclose(e, np.degrees([math.pi - 0.1, 0.2, 2 * math.pi - 6.2,
+                                              math.pi]), atol=1e-9)
+    np.testing.assert_allclose(e180, np.degrees([0.1, 0.2, 2 * math.pi - 6.2, 0.0]),
+                               atol=1e-9)
+
+
+def _stats_case():
+    """Four matched cars, one per distance bin, one unmatched GT car (30-60) and one
+    unmatched prediction (> 90); known depth / size / heading errors."""
+    y, (l, h, w) = 5.0, (4.0, 1.5, 1.8)
+    zs, xs = [20.0, 45.0, 45.0, 75.0, 120.0], [0.0, 0.0, 8.0, 0.0, 0.0]
+    ry = 0.3
+    gt3 = np.array([[x, y, z, l, h, w, ry] for x, z in zip(xs, zs)])
+    gt = annos(['Car'] * 5, boxes3d=gt3)
+    dz = np.array([1.0, -2.0, 3.0, 4.0])
+    dry = np.array([0.2, math.pi - 0.1, 0.2, -(math.pi - 0.3)])
+    keep = [0, 1, 3, 4]
+    p3 = gt3[keep].copy()
+    p3[:, 2] += dz
+    p3[:, 3] += 0.5
+    p3[:, 6] = np.asarray(ry + dry + math.pi) % (2 * math.pi) - math.pi
+    fp = np.array([[-30.0, y, 95.0, l, h, w, 0.0]])
+    p3 = np.concatenate([p3, fp])
+    bbox = np.concatenate([gt['bbox'][keep], project_boxes_2d(fp, K, IMG)])
+    dt = annos(['Car'] * 5, bbox=bbox, boxes3d=p3, score=[0.9, 0.8, 0.7, 0.6, 0.5],
+               depth_direct=p3[:, 2].copy(), depth_ground=np.r_[gt3[keep, 2] + 0.5, 90.0],
+               depth_log_var=np.zeros(5))
+    return gt, dt, gt3, p3, dz
+
+
+def test_statistics_per_distance_bin():
+    gt, dt, gt3, p3, dz = _stats_case()
+    res = analyze([gt], [dt], [K], CLASSES, oracle=False)
+    assert res['bin_labels'] == ['0-30', '30-60', '60-90', '>90', 'all']
+    assert res['depth_candidates'] == ['depth_direct', 'depth_ground']
+    car = res['errors']['Car']
+    counts = [(car[b]['n_gt'], car[b]['n_matched'], car[b]['n_unmatched_gt'],
+               car[b]['n_unmatched_pred']) for b in res['bin_labels']]
+    assert counts == [(1, 1, 0, 0), (2, 1, 1, 0), (1, 1, 0, 0), (1, 1, 0, 1), (5, 4, 1, 1)]
+    assert car['30-60']['recall'] == 0.5 and car['all']['recall'] == 0.8
+    assert car['0-30']['recall'] == 1.0
+    for b, e in zip(('0-30', '30-60', '60-90', '>90'), dz):
+        s = car[b]
+        z_gt = gt3[[0, 1, 3, 4]][['0-30', '30-60', '60-90', '>90'].index(b), 2]
+        assert s['depth_abs_median_m'] == pytest.approx(abs(e))
+        assert s['depth_bias_median_m'] == pytest.approx(e)
+        assert s['depth_rel_median_pct'] == pytest.approx(100 * abs(e) / z_gt)
+        assert s['size_abs_median_m'] == pytest.approx(dict(l=0.5, h=0.0, w=0.0))
+        assert s['size_rel_median_pct'] == pytest.approx(100 * 0.5 / 4.0 / 3)
+        # candidates: depth_direct is the final depth, depth_ground is GT + 0.5
+        assert s['candidates']['depth_direct']['abs_median_m'] == pytest.approx(abs(e))
+        assert s['candidates']['depth_ground']['abs_median_m'] == pytest.approx(0.5)
+        assert s['candidates']['depth_ground']['bias_median_m'] == pytest.approx(0.5)
+        # the centre moves along z only (x = 0): v = fy y_gc / z + cy
+        y_gc = 5.0 - 0.75
+        du = 1000.0 * y_gc * abs(1 / (z_gt + e) - 1 / z_gt)
+        assert s['center_median_px'] == pytest.approx(du, rel=1e-6)
+    heading = {b: (car[b]['heading_median_deg'], car[b]['heading_mod180_median_deg'])
+               for b in res['bin_labels']}
+    d = math.degrees
+    assert heading['0-30'] == pytest.approx((d(0.2), d(0.2)))
+    assert heading['30-60'] == pytest.approx((d(math.pi - 0.1), d(0.1)))
+    assert heading['>90'] == pytest.approx((d(math.pi - 0.3), d(0.3)))
+    all_ = car['all']
+    assert all_['depth_abs_median_m'] == pytest.approx(2.5)
+    assert all_['depth_bias_median_m'] == pytest.approx(2.0)  # median of 1, -2, 3, 4
+    assert all_['heading_median_deg'] == pytest.approx((d(0.2) + d(math.pi - 0.3)) / 2)
+    assert all_['heading_gt30_frac'] == 0.5 and all_['heading_mod180_gt30_frac'] == 0.0
+    assert all_['heading_mod180_median_deg'] == pytest.approx(d(0.2))
+    # classes without GT: counts 0, medians None
+    ped = res['errors']['Pedestrian']['all']
+    assert ped['n_gt'] == 0 and ped['recall'] is None and ped['depth_abs_median_m'] is None
+    text = format_error_tables(res)
+    assert 'depth_ground' in text and 'recall' in text and '%180' in text
+    json.dumps(res)  # JSON-ready (None for NaN)
+
+
+def test_statistics_level_and_candidate_names():
+    gt, dt, *_ = _stats_case()
+    gt['occluded'] = np.array([2.0, 0, 0, 0, 0])  # the 20 m car is heavily occluded
+    from monogae.evaluation.kitti_ap import KITTI_DIFFICULTIES
+    res = analyze([gt], [dt], [K], CLASSES,
+                  AnalysisProtocol(stats_level=KITTI_DIFFICULTIES[1]), oracle=False)
+    car = res['errors']['Car']
+    assert res['stats_level'] == 'moderate'
+    # moderate: occlusion <= 1 and 2D height > 25 px
+    valid = (gt['occluded'] <= 1) & (gt['bbox'][:, 3] - gt['bbox'][:, 1] > 25)
+    assert not valid[0] and valid[1]
+    assert car['0-30']['n_gt'] == 0 and car['all']['n_gt'] == int(valid.sum())
+    # the prediction matched to the ignored car is no unmatched prediction either
+    assert car['0-30']['n_unmatched_pred'] == 0
+    assert car['>90']['n_unmatched_pred'] == 1
+    assert depth_candidate_names(['depth_log_var', 'depth_b', 'depth_a', 'bboxes_3d',
+                                  'query_index']) == ['depth_a', 'depth_b']
+
+
+def test_protocol_from_metric():
+    from monogae.evaluation.metrics import Rope3DMetric
+    m = RoadsideKittiMetric('info.pkl', iou_thresholds=[
+        dict(Car=0.7, Pedestrian=0.5, Cyclist=0.5), dict(Car=0.5, Pedestrian=0.25,
+                                                         Cyclist=0.25)],
+        difficulty_mode='overall', max_distance=80.0)
+    p = protocol_from_metric(m, match_iou=0.6)
+    assert p.iou_thresholds == dict(Car=0.7, Pedestrian=0.5, Cyclist=0.5)
+    assert p.level.name == 'overall' and p.max_distance == 80.0 and p.match_iou == 0.6
+    assert p.similar_classes is None and not p.drop_unmapped_gt
+    p = protocol_from_metric(RoadsideKittiMetric('info.pkl'))
+    assert p.level.name == 'moderate' and p.iou_thresholds['Car'] == 0.5
+    r = protocol_from_metric(Rope3DMetric('info.pkl', iou_thresholds=[0.5, 0.7]))
+    assert r.iou_thresholds == dict(Car=0.5, Big_Vehicle=0.5, Cyclist=0.5, Pedestrian=0.5)
+    assert r.similar_classes == {} and r.drop_unmapped_gt and r.level.name == 'overall'
+    assert r.classes == ['Car', 'Big_Vehicle', 'Cyclist', 'Pedestrian']
+
+
+# ------------------------------------------------------------------------ oracle
+def test_oracle_fields_move_the_box_as_documented():
+    y, (l, h, w) = 5.0, (4.0, 1.5, 1.8)
+    g3 = np.array([[2.0, y, 30.0, l, h, w, 0.4]])
+    gt = annos(['Car'], boxes3d=g3)
+    p3 = g3.copy()
+    p3[0, 0] += 1.0         # centre off (same depth)
+    p3[0, 3:6] += (0.3, 0.4, 0.2)
+    p3[0, 1] += 0.2         # bottom moves with the larger h: gravity centre kept
+    p3[0, 6] = 0.9
+    dt = annos(['Car'], bbox=gt['bbox'], boxes3d=p3, score=[0.9])
+    m = [np.array([0])]
+    allo = oracle_annos([gt], [dt], m, [K], ('depth', 'center', 'size', 'heading'))[0]
+    np.testing.assert_allclose(allo['location'], g3[:, :3], atol=1e-9)
+    np.testing.assert_allclose(allo['dimensions'], g3[:, 3:6], atol=1e-12)
+    assert allo['rotation_y'][0] == pytest.approx(0.4)
+    # the centre oracle keeps the (already right) depth: GT gravity centre; alpha kept
+    c = oracle_annos([gt], [dt], m, [K], ('center', ))[0]
+    gc_gt = g3[0, :3] - [0, h / 2, 0]
+    np.testing.assert_allclose(c['location'][0] - [0, p3[0, 4] / 2, 0], gc_gt, atol=1e-9)
+    alpha = 0.9 - math.atan2(p3[0, 0], p3[0, 2])
+    assert c['rotation_y'][0] == pytest.approx(alpha + math.atan2(2.0, 30.0))
+    # the depth oracle changes nothing here (the depth is right)
+    dd = oracle_annos([gt], [dt], m, [K], ('depth', ))[0]
+    np.testing.assert_allclose(dd['location'], p3[:, :3], atol=1e-9)
+    # size: the gravity centre stays, the bottom follows the GT height
+    s = oracle_annos([gt], [dt], m, [K], ('size', ))[0]
+    assert s['location'][0, 1] == pytest.approx(p3[0, 1] - p3[0, 4] / 2 + h / 2)
+    hd = oracle_annos([gt], [dt], m, [K], ('heading', ))[0]
+    assert hd['rotation_y'][0] == pytest.approx(0.4)
+    np.testing.assert_allclose(hd['location'], p3[:, :3])
+    # unmatched predictions and the input stay unchanged
+    un = oracle_annos([gt], [dt], [np.array([-1])], [K], ('depth', 'center'))[0]
+    np.testing.assert_array_equal(un['location'], p3[:, :3])
+    np.testing.assert_array_equal(dt['location'], p3[:, :3])
+    with pytest.raises(ValueError, match='unknown oracle'):
+        oracle_annos([gt], [dt], m, [K], ('scale', ))
+
+
+@pytest.fixture(scope='module')
+def depth_perturbed(tmp_path_factory):
+    """45 frames (>= 40 GT per class, so R40 can reach 100) and predictions that are
+    the GT moved 15 % farther along their rays, with depth candidates."""
+    frames = make_frames(45, CLASSES)
+    path = write_info(tmp_path_factory.mktemp('ea') / 'info.pkl', frames, CLASSES)
+    samples = gt_as_predictions(frames, CLASSES)
+    for s in samples:
+        b = s['pred_instances_3d']['bboxes_3d'].tensor
+        gc = b[:, :3].clone()
+        gc[:, 1] -= b[:, 4] / 2
+        gc *= 1.15
+        gc[:, 1] += b[:, 4] / 2
+        b[:, :3] = gc
+        s['pred_instances_3d']['depth_direct'] = b[:, 2].clone()
+        s['pred_instances_3d']['depth_ground'] = b[:, 2] / 1.15
+        s['pred_instances_3d']['depth_log_var'] = b[:, 2] * 0
+    return path, samples
+
+
+def test_oracle_depth_perturbed_predictions(depth_perturbed):
+    path, samples = depth_perturbed
+    records = [prediction_record(s) for s in samples]
+    assert sorted(records[0]['candidates']) == ['depth_direct', 'depth_ground']
+    protocol = AnalysisProtocol()
+    inp = prepare_annos(records, path, protocol)
+    res = analyze(inp.gts, inp.dts, inp.cam2imgs, inp.classes, protocol, inp.names)
+    rows = res['oracle']['rows']
+    assert res['oracle']['metric'] == 'AP3D_R40_moderate'
+    assert res['oracle']['iou_3d'] == dict(Car=0.5, Pedestrian=0.25, Cyclist=0.25)
+    assert res['oracle']['n_matched'] == dict(Car=45, Pedestrian=45, Cyclist=45)
+    for cls in CLASSES:
+        assert rows['depth'][cls]['AP3D'] == pytest.approx(rows['all'][cls]['AP3D'])
+        assert rows['depth'][cls]['AP3D'] == pytest.approx(100.0)
+        assert rows['depth'][cls]['APBEV'] == pytest.approx(100.0)
+        assert rows['none'][cls]['AP3D'] < 90.0
+        for row in ('center', 'size', 'heading'):  # depth stays wrong
+            assert rows[row][cls]['AP3D'] < 90.0
+    # 'none' is the metric's own AP3D|R40 moderate
+    metric = RoadsideKittiMetric(path)
+    metric.dataset_meta = dict(classes=list(CLASSES))
+    for s in samples:
+        metric.process({}, [s])
+    ap = metric.evaluate(len(samples))
+    for cls, thr in (('Car', 0.5), ('Pedestrian', 0.25), ('Cyclist', 0.25)):
+        key = f'Roadside/{cls}/AP3D_R40_moderate@{thr:.2f}'
+        assert rows['none'][cls]['AP3D'] == pytest.approx(ap[key])
+    car = res['errors']['Car']['all']
+    assert car['depth_rel_median_pct'] == pytest.approx(15.0, abs=1e-4)
+    assert car['candidates']['depth_ground']['abs_median_m'] == pytest.approx(0, abs=1e-4)
+    assert car['center_median_px'] == pytest.approx(0, abs=1e-3)
+    assert car['heading_median_deg'] == pytest.approx(0, abs=1e-3)
+    text = format_oracle_table(res)
+    assert 'projected centre' in text and 'AP3D' in text and 'moderate' in text
+
+
+# --------------------------------------------------------------------------- CLI
+def _load_tool():
+    spec = importlib.util.spec_from_file_location(
+        'tool_analyze_errors', osp.join(ROOT, 'tools', 'analyze_errors.py'))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope='module')
+def tiny_run(tmp_path_factory):
+    """A 2-frame synthetic val split, the shrunk small config and a random model."""
+    import torch
+    from mmdet3d.registry import MODELS
+    from mmdet3d.utils import register_all_modules
+
+    from monogae.engine.testing import make_tiny_dair, tiny_train_config
+    tmp = tmp_path_factory.mktemp('ea_cli')
+    root = make_tiny_dair(str(tmp / 'data'), frames=1, val_frames=2)
+    cfg = tiny_train_config(root, str(tmp / 'wd'))
+    config = str(tmp / 'cfg.py')
+    cfg.dump(config)
+    register_all_modules(init_default_scope=True)
+    torch.manual_seed(0)
+    model = MODELS.build(cfg.model)
+    ckpt = str(tmp / 'random.pth')
+    torch.save({'state_dict': model.state_dict()}, ckpt)
+    return tmp, config, ckpt
+
+
+def test_cli_end_to_end(tiny_run, capsys):
+    tmp, config, ckpt = tiny_run
+    tool = _load_tool()
+    out = str(tmp / 'errors.json')
+    tool.main([config, ckpt, '--json', out, '--max-frames', '2', '--cfg-options',
+               'model.test_cfg.score_thr=0.0'])
+    res = json.loads(open(out).read())
+    assert {'classes', 'frames', 'match_iou', 'stats_level', 'distance_bins', 'bin_labels',
+            'depth_candidates', 'errors', 'oracle', 'config', 'checkpoint',
+            'ann_file'} <= set(res)
+    assert res['frames'] == 2 and res['classes'] == CLASSES
+    assert res['distance_bins'] == [[0, 30], [30, 60], [60, 90], [90, None]]
+    for cls in CLASSES:
+        assert set(res['errors'][cls]) == set(res['bin_labels'])
+        assert res['errors'][cls]['all']['n_gt'] == sum(
+            res['errors'][cls][b]['n_gt'] for b in res['bin_labels'][:-1])
+    assert set(res['oracle']['rows']) == {'none', 'depth', 'center', 'size', 'heading',
+                                          'all'}
+    n_pred = sum(res['errors'][c]['all']['n_unmatched_pred'] +
+                 res['errors'][c]['all']['n_matched'] for c in CLASSES)
+    assert n_pred > 0  # the random model's predictions arrived
+    text = capsys.readouterr().out
+    assert 'Oracle (MonoDLE)' in text and 'Detection and depth' in text
+
+
+def test_cli_names_missing_files(tiny_run):
+    tmp, config, ckpt = tiny_run
+    tool = _load_tool()
+    with pytest.raises(SystemExit, match='nope.pth'):
+        tool.main([config, str(tmp / 'nope.pth')])
+    with pytest.raises(SystemExit, match='config not found: .*nope.py'):
+        tool.main([str(tmp / 'nope.py'), ckpt])
+    with pytest.raises(SystemExit, match='ann_file .*missing_info.pkl'):
+        tool.main([config, ckpt, '--cfg-options',
+                   f'test_evaluator.ann_file={tmp}/missing_info.pkl'])
