@@ -1,8 +1,13 @@
 """monogae.ground: ground-plane geometry and the ground representations.
 
 See ``plane`` (conventions, pose, ray casting, fitting), ``camera`` (projection-matrix
-helpers), ``ground_map`` (depth / equation / refined maps) and ``io`` (denorm files).
+helpers), ``ground_map`` (depth / equation / refined maps), ``boxes`` (boxes standing on
+the ground, the ground frame) and ``io`` (denorm files).
 """
+from .boxes import (camera_to_ground_boxes, camera_to_ground_points,
+                    camera_to_ground_transform, ground_aligned_corners, ground_box_axes,
+                    ground_frame, ground_to_camera_boxes, ground_to_camera_points,
+                    ground_yaw_to_ry, ry_to_ground_yaw)
 from .camera import (apply_homography, as_cam2img, camera_center, flip_cam2img,
                      pad_cam2img, pixel_rays, project_points, rotation_homography,
                      scale_cam2img, to_opencv_pixels)
@@ -17,6 +22,9 @@ from .plane import (backproject_to_plane, fit_plane, level_to_camera_rotation,
                     point_plane_height, pose_to_plane, transform_plane)
 
 __all__ = [
+    'camera_to_ground_boxes', 'camera_to_ground_points', 'camera_to_ground_transform',
+    'ground_aligned_corners', 'ground_box_axes', 'ground_frame', 'ground_to_camera_boxes',
+    'ground_to_camera_points', 'ground_yaw_to_ry', 'ry_to_ground_yaw',
     'apply_homography', 'as_cam2img', 'camera_center', 'flip_cam2img', 'pad_cam2img',
     'pixel_rays', 'project_points', 'rotation_homography', 'scale_cam2img',
     'to_opencv_pixels', 'ACCEPTED', 'REJECT_CAMERA_BELOW', 'REJECT_COLLINEAR',
