@@ -153,3 +153,65 @@ def test_torchscript_export_matches_the_inferencer(tiny, tmp_path):
                           '--out', str(tmp_path / 'x.pt')],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and 'checkpoint not found' in bad.stderr
+
+
+def test_inferencer_ground_frame(tiny):
+    """frame='ground': the boxes also come in the ground frame of denorm, and go back."""
+    from monogae.apis import InferenceError, MonoGAEInferencer
+    from monogae.ground import camera_to_ground_boxes, ground_to_camera_boxes
+    d, cfg, ckpt = tiny
+    with pytest.raises(InferenceError, match='frame'):
+        MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'), frame='world')
+    with pytest.raises(InferenceError, match='denorm'):
+        MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'), frame='ground')
+    inf = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'),
+                            denorm=str(d / 'denorm.txt'), score_thr=0.0, frame='ground')
+    img = np.random.RandomState(0).randint(0, 255, (270, 480, 3), np.uint8)
+    r = inf(img)[0]
+    assert r['frame'] == 'ground' and len(r['scores']) > 0
+    g = r['bboxes_3d_ground']
+    assert g.shape == r['bboxes_3d'].shape
+    np.testing.assert_allclose(g, camera_to_ground_boxes(r['bboxes_3d'].astype(np.float64),
+                                                         inf.denorm))
+    np.testing.assert_allclose(ground_to_camera_boxes(g, inf.denorm)[:, :6],
+                               r['bboxes_3d'][:, :6], atol=1e-4)
+    # the ground z of a bottom centre is its height above the plane
+    n, dd = inf.denorm[:3], inf.denorm[3]
+    np.testing.assert_allclose(g[:, 2], r['bboxes_3d'][:, :3] @ n + dd, atol=1e-4)
+    t = r['camera_to_ground']
+    np.testing.assert_allclose(r['bboxes_3d'][:, :3] @ t[:3, :3].T + t[:3, 3], g[:, :3],
+                               atol=1e-4)
+    # the KITTI lines stay in the camera frame
+    assert [float(v) for v in r['kitti_lines'][0].split()[11:14]] == pytest.approx(
+        r['bboxes_3d'][0, :3].tolist(), abs=1e-3)
+
+
+def test_infer_tool_ground_frame(tiny, tmp_path):
+    """tools/infer.py --frame ground (in-process): ground-frame JSON, camera-frame KITTI
+    files the project's reader parses, a note next to them."""
+    import importlib.util
+
+    import cv2
+    from monogae.evaluation.kitti_format import list_label_ids, read_kitti_dir
+    d, cfg, ckpt = tiny
+    img = tmp_path / '000007.jpg'
+    cv2.imwrite(str(img), np.random.RandomState(3).randint(0, 255, (270, 480, 3), np.uint8))
+    spec = importlib.util.spec_from_file_location('infer_tool', osp.join(ROOT, 'tools', 'infer.py'))
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = tmp_path / 'out'
+    base = [str(img), '--calib', str(d / 'calib.txt'), '--config', cfg, '--checkpoint', ckpt,
+            '--score-thr', '0.0']
+    with pytest.raises(SystemExit, match='--denorm'):
+        tool.main(base + ['--out', str(out), '--frame', 'ground'])
+    res = tool.main(base + ['--denorm', str(d / 'denorm.txt'), '--out', str(out),
+                            '--frame', 'ground'])['000007']
+    js = json.loads((out / 'results.json').read_text())['000007']
+    assert js['frame'] == 'ground' and 'ground frame' in js['box_format']
+    assert np.asarray(js['boxes_3d']).shape == (len(js['scores']), 7)
+    assert np.asarray(js['camera_to_ground']).shape == (4, 4)
+    assert 'CAMERA frame' in (out / 'kitti' / 'README.md').read_text()
+    assert list_label_ids(str(out / 'kitti')) == ['000007']
+    kitti = read_kitti_dir(str(out / 'kitti'), ['000007'], with_score=True)['000007']
+    assert len(kitti['name']) == len(js['scores'])
+    assert (out / 'vis' / '000007_boxes.png').exists() and res['frame'] == 'ground'

@@ -1,12 +1,15 @@
 """Write images of a dataset's training samples with the 3D boxes and the ground map.
 
     python tools/browse_dataset.py CONFIG --out DIR [--num N] [--split train|val]
-        [--cfg-options key=value ...]
+        [--plain-boxes] [--cfg-options key=value ...]
 
 Runs the config's train pipeline with the random flip off, stopping before packing, and
 draws on the network input image:
 
-* the ground-truth 3D boxes (yaw-only ``CameraInstance3DBoxes``, class colours) and the
+* the ground-truth 3D boxes (class colours) standing on the frame's ground plane
+  ``denorm`` (upright along its normal, heading projected onto it:
+  ``monogae.ground.ground_aligned_corners``); ``--plain-boxes`` draws the yaw-only
+  ``CameraInstance3DBoxes`` instead (they lean by the camera's pitch); and the
   annotated 2D boxes (thin white);
 * the ground map of ``GenerateGroundPlaneMap`` as a colour overlay: for the plane modes
   (``refined``/``equation``) the height (m) of each cell's ground point (the ray through
@@ -32,6 +35,9 @@ def parse_args(argv=None):
     p.add_argument('--split', default='train', choices=['train', 'val'],
                    help='which dataloader\'s dataset (annotations are needed)')
     p.add_argument('--range', type=float, default=0.5, help='overlay full scale (m)')
+    p.add_argument('--plain-boxes', action='store_true',
+                   help='draw the yaw-only camera boxes instead of boxes standing on the '
+                   'ground plane')
     p.add_argument('--cfg-options', nargs='+', default=[], help='key=value overrides')
     return p.parse_args(argv)
 
@@ -82,7 +88,7 @@ def ground_overlay(img, gmap, gmask, cam2img, plane, stride, full_scale=0.5, alp
         col[:, 0] = np.where(t < 0, -255 * t, 0)  # blue below G
         col[:, 1] = 255 * (1 - np.abs(t)) * 0.6
         valid = np.isfinite(vals) & gmask.reshape(-1)
-        legend = f'ground map: height above G, +-{full_scale:.2f} m (blue below, red above)'
+        legend = f'ground map: height above G +-{full_scale:.2f} m (blue below, red above)'
     else:
         d = gmap.reshape(-1).astype(np.float64)
         valid = gmask.reshape(-1) & (d > 0)
@@ -99,7 +105,7 @@ def ground_overlay(img, gmap, gmask, cam2img, plane, stride, full_scale=0.5, alp
     return out.astype(np.uint8), legend
 
 
-def render(results, classes, stride, full_scale):
+def render(results, classes, stride, full_scale, ground_aligned=True):
     import cv2
     from monogae.ground import plane_to_pose
     from monogae.visualization.draw import draw_boxes_2d, draw_boxes_3d
@@ -117,11 +123,13 @@ def render(results, classes, stride, full_scale):
     img = draw_boxes_2d(img, results.get('gt_bboxes', np.zeros((0, 4))))
     if len(boxes):
         img = draw_boxes_3d(img, boxes, cam2img, labels=labels, thickness=1,
-                            texts=[classes[i] for i in labels])
+                            texts=[classes[i] for i in labels],
+                            plane=plane if ground_aligned else None)
     height, pitch, roll = plane_to_pose(plane, degrees=True)
     head = (f"{results.get('frame_id', results.get('sample_idx'))}  G: camera height "
             f'{float(height):.2f} m, pitch {float(pitch):.1f} deg, roll {float(roll):.1f} deg, '
             f'{len(boxes)} objects')
+    legend += '; boxes on G' if ground_aligned else '; plain boxes'
     bar = np.zeros((34, img.shape[1], 3), np.uint8)
     cv2.putText(bar, head, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(bar, legend, (4, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (200, 200, 200), 1,
@@ -147,7 +155,8 @@ def main(argv=None):
     n = min(args.num, len(ds))
     for i in range(n):
         results = ds[i]
-        img = render(results, classes, stride, args.range)
+        img = render(results, classes, stride, args.range,
+                     ground_aligned=not args.plain_boxes)
         name = str(results.get('frame_id', results.get('sample_idx', i)))
         path = osp.join(args.out, f'{name}.png')
         if not cv2.imwrite(path, img):

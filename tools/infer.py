@@ -2,12 +2,22 @@
 
     python tools/infer.py INPUT --calib CALIB [--denorm DENORM] --config CFG
                           --checkpoint CKPT --out DIR [--score-thr 0.2] [--device cpu]
+                          [--frame camera|ground] [--plain-boxes]
 
 INPUT comes from one fixed roadside camera; CALIB is its calibration (Rope3D ``P2:`` text
 or DAIR-V2X-I ``camera_intrinsic`` JSON) and DENORM its ground plane (Rope3D ``denorm``
 text, or a JSON with ``denorm``), both for the original image size.  Writes
-``DIR/kitti/{name}.txt`` (KITTI lines with scores), ``DIR/results.json``, pictures in
-``DIR/vis/`` and, for a video, ``DIR/{video name}_pred.mp4``.
+``DIR/kitti/{name}.txt`` (KITTI lines with scores, always in the camera frame),
+``DIR/results.json``, pictures in ``DIR/vis/`` and, for a video,
+``DIR/{video name}_pred.mp4``.
+
+With DENORM the pictures show the boxes standing on the ground plane (upright along its
+normal, heading projected onto it) and the bird's-eye view in the ground frame;
+``--plain-boxes`` draws the yaw-only camera boxes.  ``--frame ground`` (needs DENORM)
+writes the boxes of ``results.json`` in the ground frame of docs/conventions.md
+(``[x, y, z, l, w, h, yaw]``: bottom centre, size, yaw on the ground) with the frame's
+``camera_to_ground`` transform; the KITTI files stay in the camera frame (noted in
+``DIR/kitti/README.md`` and printed).
 """
 import argparse
 import json
@@ -24,6 +34,14 @@ import numpy as np
 sys.path.insert(0, osp.join(osp.dirname(osp.abspath(__file__)), '..', 'projects', 'MonoGAE'))
 
 IMAGE_EXT = ('.jpg', '.jpeg', '.png', '.bmp')
+KITTI_README = """KITTI label files of tools/infer.py --frame ground
+
+The *.txt files here are in the CAMERA frame (x right, y down, z forward, metres), KITTI
+fields `type trunc occ alpha x1 y1 x2 y2 h w l x y z ry score` with (x, y, z) the
+bottom centre: they are what the project's KITTI readers and evaluators expect.
+The ground-frame boxes are in ../results.json (`boxes_3d`, `box_format`,
+`camera_to_ground`); see docs/conventions.md, "Ground frame".
+"""
 VIDEO_EXT = ('.mp4', '.avi', '.mov', '.mkv')
 
 
@@ -37,6 +55,11 @@ def parse_args(argv=None):
     p.add_argument('--out', required=True, help='output folder')
     p.add_argument('--score-thr', type=float, default=0.2)
     p.add_argument('--device', default='cpu')
+    p.add_argument('--frame', default='camera', choices=['camera', 'ground'],
+                   help='frame of the boxes in results.json (ground needs --denorm); the '
+                   'KITTI files are always in the camera frame')
+    p.add_argument('--plain-boxes', action='store_true',
+                   help='draw the yaw-only camera boxes, not boxes standing on the plane')
     p.add_argument('--max-frames', type=int, default=None, help='video: stop after N frames')
     p.add_argument('--amp', action='store_true',
                    help='bf16 autocast on CPU (fp16 on CUDA): faster, bf16 rounding')
@@ -85,15 +108,26 @@ def main(argv=None):
     import cv2
 
     from monogae.apis import CalibrationError, InferenceError, MonoGAEInferencer
+    from monogae.apis.inferencer import CAMERA_BOX_FORMAT, GROUND_BOX_FORMAT
     from monogae.visualization import render_sample
+    if args.frame == 'ground' and args.denorm is None:
+        raise SystemExit('[infer] --frame ground needs the ground plane: --denorm DENORM')
     try:
         inf = MonoGAEInferencer(args.config, args.checkpoint, cam2img=args.calib,
                                 denorm=args.denorm, device=args.device,
                                 score_thr=args.score_thr, optimize=not args.no_optimize,
-                                amp=args.amp)
+                                amp=args.amp, frame=args.frame)
     except (CalibrationError, InferenceError) as e:
         raise SystemExit(f'[infer] {e}')
     os.makedirs(osp.join(args.out, 'kitti'), exist_ok=True)
+    if args.frame == 'ground':
+        # not a .txt: the KITTI readers list DIR/kitti/*.txt as frames
+        with open(osp.join(args.out, 'kitti', 'README.md'), 'w') as f:
+            f.write(KITTI_README)
+        print('[infer] --frame ground: results.json has ground-frame boxes; the KITTI files '
+              f'in {osp.join(args.out, "kitti")} stay in the camera frame')
+    elif inf.denorm is None and not args.plain_boxes:
+        print('[infer] no --denorm: pictures show the plain yaw-only boxes')
     vis_dir = osp.join(args.out, 'vis')
     is_video = args.input.lower().endswith(VIDEO_EXT)
     writer = None
@@ -102,13 +136,20 @@ def main(argv=None):
         res = inf([img], names=[name])[0]
         with open(osp.join(args.out, 'kitti', f'{name}.txt'), 'w') as f:
             f.write(''.join(line + '\n' for line in res['kitti_lines']))
-        all_results[name] = dict(
-            boxes_3d=res['bboxes_3d'].tolist(), scores=res['scores'].tolist(),
-            labels=res['class_names'], bboxes_2d=res['bboxes'].tolist(),
-            box_format='[x, y, z, l, h, w, ry], bottom centre, camera frame (m, rad)')
+        if args.frame == 'ground':
+            frame_res = dict(frame='ground', boxes_3d=res['bboxes_3d_ground'].tolist(),
+                             box_format=GROUND_BOX_FORMAT,
+                             camera_to_ground=res['camera_to_ground'].tolist(),
+                             denorm=inf.denorm.tolist())
+        else:
+            frame_res = dict(frame='camera', boxes_3d=res['bboxes_3d'].tolist(),
+                             box_format=CAMERA_BOX_FORMAT)
+        all_results[name] = dict(frame_res, scores=res['scores'].tolist(),
+                                 labels=res['class_names'], bboxes_2d=res['bboxes'].tolist())
         paths = render_sample(vis_dir, name, img, inf.cam2img, pred_boxes=res['bboxes_3d'],
                               pred_scores=res['scores'], pred_labels=res['labels'],
-                              score_thr=args.score_thr, class_names=inf.classes)
+                              score_thr=args.score_thr, class_names=inf.classes,
+                              plane=inf.denorm, ground_aligned=not args.plain_boxes)
         if is_video:
             frame = cv2.imread(paths['boxes'])
             if writer is None:

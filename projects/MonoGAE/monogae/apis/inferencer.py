@@ -7,7 +7,10 @@
 
 The intrinsics and the plane belong to the original images; the test pipeline of the
 config (resize to the network input, ...) rescales them, and the predictions come back
-in the original camera and pixels.
+in the original camera and pixels.  With ``frame='ground'`` (needs ``denorm``) each
+result also holds the boxes in the ground frame of the plane (``docs/conventions.md``:
+origin the camera's foot on the plane, z up along its normal, x the camera's x on the
+plane): ``[x, y, z, l, w, h, yaw]``, bottom centre, yaw about ground z from ground x.
 """
 import copy
 import os.path as osp
@@ -20,6 +23,14 @@ from .calib import CalibrationError, read_cam2img, read_denorm
 
 class InferenceError(RuntimeError):
     """A model, checkpoint or input that cannot be used for inference."""
+
+
+FRAMES = ('camera', 'ground')
+CAMERA_BOX_FORMAT = '[x, y, z, l, h, w, ry], bottom centre, camera frame (m, rad)'
+GROUND_BOX_FORMAT = ('[x, y, z, l, w, h, yaw], bottom centre, ground frame (m, rad): origin '
+                     'the camera\'s foot on the plane, z up (plane normal), x = camera x on '
+                     'the plane, y = z cross x; yaw about z from x, counter-clockwise seen '
+                     'from above')
 
 
 def _as_cam2img(cam2img):
@@ -60,10 +71,17 @@ class MonoGAEInferencer:
             channels-last backbone; same results within float32 rounding, faster).
         amp (bool): run the network under bf16 autocast (CPU) / fp16 (CUDA): faster
             where the CPU has bf16 units, results differ within bf16 rounding.
+        frame (str): 'camera' (default) or 'ground': also return the boxes in the
+            ground frame of ``denorm`` (``bboxes_3d_ground``, see :meth:`__call__`);
+            'ground' needs ``denorm``.
     """
 
     def __init__(self, config, checkpoint, cam2img, denorm=None, device='cpu',
-                 score_thr=0.2, optimize=True, amp=False):
+                 score_thr=0.2, optimize=True, amp=False, frame='camera'):
+        if frame not in FRAMES:
+            raise InferenceError(f'frame: must be one of {FRAMES}, got {frame!r}')
+        if frame == 'ground' and denorm is None:
+            raise InferenceError("frame='ground' needs the ground plane (denorm)")
         from mmengine.config import Config
         from mmengine.dataset import Compose
         from mmengine.runner import load_checkpoint
@@ -101,6 +119,14 @@ class MonoGAEInferencer:
         self.amp = bool(amp)
         self.cam2img = _as_cam2img(cam2img)
         self.denorm = _as_denorm(denorm)
+        self.frame = frame
+        self.camera_to_ground = None
+        if frame == 'ground':
+            from monogae.ground import camera_to_ground_transform
+            try:
+                self.camera_to_ground = np.asarray(camera_to_ground_transform(self.denorm))
+            except ValueError as e:
+                raise CalibrationError(f'denorm: {e}') from None
         self.score_thr = score_thr
         pipeline = copy.deepcopy(config.test_dataloader.dataset.pipeline)
         if pipeline and 'Load' in pipeline[0]['type'] and 'Image' in pipeline[0]['type']:
@@ -141,7 +167,10 @@ class MonoGAEInferencer:
         """Predict for a list of BGR images; returns one dict per image.
 
         Each dict: ``bboxes_3d`` (N, 7) bottom-centre camera boxes, ``scores`` (N,),
-        ``labels`` (N,), ``class_names``, ``bboxes`` (N, 4) 2D boxes, ``kitti_lines``.
+        ``labels`` (N,), ``class_names``, ``bboxes`` (N, 4) 2D boxes, ``kitti_lines``
+        (camera frame, always), ``frame``; with ``frame='ground'`` also
+        ``bboxes_3d_ground`` (N, 7) ``[x, y, z, l, w, h, yaw]`` in the ground frame
+        (:func:`monogae.ground.camera_to_ground_boxes`) and ``camera_to_ground`` (4, 4).
         """
         from mmengine.dataset import pseudo_collate
 
@@ -204,5 +233,10 @@ class MonoGAEInferencer:
             lines.append(format_kitti_line(n, 0.0, 0, alpha, bb.tolist(), [l, h, w],
                                            [x, y, z], ry, score=float(s)))
         res = dict(bboxes_3d=boxes, scores=scores, labels=labels, class_names=names,
-                   bboxes=b2d, kitti_lines=lines, sample=sample)
+                   bboxes=b2d, kitti_lines=lines, sample=sample, frame=self.frame)
+        if self.frame == 'ground':
+            from monogae.ground import camera_to_ground_boxes
+            res['bboxes_3d_ground'] = camera_to_ground_boxes(boxes.astype(np.float64),
+                                                             self.denorm)
+            res['camera_to_ground'] = self.camera_to_ground.copy()
         return res

@@ -17,6 +17,36 @@ def _get(sample, *names):
     return None
 
 
+def original_plane(metainfo):
+    """Ground plane ``(4,)`` float64 of the **original** image's camera, or None.
+
+    ``metainfo['denorm']`` is the plane of the network input: mirrored (``a -> -a``)
+    when ``metainfo['flip']`` and moved by ``cam_perturbation`` (``p' = R p + t``) after
+    an ``ExtrinsicPerturbation``.  The predictions (``pred_instances_3d``) and
+    ``eval_ann_info`` are in the original camera (the detector undoes the flip first,
+    then the perturbation), so the plane is mapped back in the same order.  Resizing
+    and padding do not change it (it is metric).
+    """
+    from monogae.ground import normalize_plane, transform_plane
+    denorm = metainfo.get('denorm') if hasattr(metainfo, 'get') else None
+    if denorm is None:
+        return None
+    if hasattr(denorm, 'detach'):
+        denorm = denorm.detach().cpu().numpy()
+    try:
+        plane = np.array(normalize_plane(np.asarray(denorm, np.float64).reshape(4),
+                                         field="metainfo['denorm']"), dtype=np.float64)
+    except ValueError:
+        return None
+    if metainfo.get('flip', False):
+        plane[0] = -plane[0]
+    pert = metainfo.get('cam_perturbation')
+    if pert is not None:
+        pert = np.asarray(pert, dtype=np.float64).reshape(4, 4)
+        plane = np.asarray(transform_plane(plane, np.linalg.inv(pert)), np.float64)
+    return plane
+
+
 def _target_ground_map(sample, gt_boxes, grid):
     """The refined ground-map target of a test frame (no target is packed at test time):
     computed from the frame's plane and the evaluation boxes, on the predicted grid."""
@@ -49,14 +79,20 @@ class MonoGAEVisualizationHook(Hook):
         interval (int): draw every ``interval``-th batch.
         max_frames (int): at most this many frames per run.
         score_thr (float): minimum score of drawn predictions.
+        ground_aligned (bool): draw the boxes upright on the frame's ground plane (the
+            original image's plane, see :func:`original_plane`) and the bird's-eye view
+            in the ground frame (default); False draws the plain yaw-only boxes
+            (``tools/test.py --show-dir DIR --cfg-options
+            default_hooks.visualization.ground_aligned=False``).
         test_out_dir (str): output folder (relative paths are under the run's log dir).
         show (bool): accepted for the mmdet3d command line; pictures are only written.
     """
     priority = 'NORMAL'
 
     def __init__(self, draw=False, interval=1, max_frames=8, score_thr=0.2,
-                 test_out_dir='vis', show=False, wait_time=0.0):
+                 test_out_dir='vis', show=False, wait_time=0.0, ground_aligned=True):
         self.draw = draw
+        self.ground_aligned = bool(ground_aligned)
         self.interval = interval
         self.max_frames = max_frames
         self.score_thr = score_thr
@@ -118,7 +154,9 @@ class MonoGAEVisualizationHook(Hook):
                           pred_ground_map=pred_map, gt_ground_map=gt_map,
                           gt_ground_mask=gt_mask,
                           ground_attn=attn, attn_grid=grid, score_thr=self.score_thr,
-                          class_names=classes)
+                          class_names=classes,
+                          plane=original_plane(sample.metainfo) if self.ground_aligned
+                          else None, ground_aligned=self.ground_aligned)
             self._count += 1
 
     def after_val_iter(self, runner, batch_idx, data_batch=None, outputs=None):

@@ -20,13 +20,18 @@ def _np(x):
 def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None,
                   pred_labels=None, gt_boxes=None, pred_ground_map=None,
                   gt_ground_map=None, gt_ground_mask=None, ground_attn=None,
-                  attn_grid=None, score_thr=0.2, class_names=None, num_queries_shown=4):
+                  attn_grid=None, score_thr=0.2, class_names=None, num_queries_shown=4,
+                  plane=None, ground_aligned=True):
     """Write the pictures of one frame under ``out_dir`` and return their paths.
 
     Args:
         img: BGR uint8 image the boxes are drawn on (the original image).
         cam2img: intrinsics of ``img``.
         pred_boxes / gt_boxes: ``(N, 7)`` bottom-centre camera boxes in ``img``'s camera.
+        plane: ``(4,)`` ground plane (``denorm``) of ``img``'s camera, or None.
+        ground_aligned: with a ``plane``, draw the boxes upright on it and the
+            bird's-eye view in the ground frame (default); False draws the plain
+            yaw-only boxes and the camera x-z view.
         pred_ground_map / gt_ground_map: ``(C, Hg, Wg)`` maps (plane or depth).
         ground_attn: ``(Q, Hg * Wg)`` ground cross-attention of the shown queries, in
             the order of ``pred_boxes`` (the highest-scoring first).
@@ -43,13 +48,17 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
     paths = {}
     pred_boxes, pred_scores, pred_labels = _np(pred_boxes), _np(pred_scores), _np(pred_labels)
     gt_boxes = _np(gt_boxes)
+    plane = _np(plane) if ground_aligned else None
+    if plane is not None:
+        plane = plane.astype(np.float64).reshape(4)
     keep = None
     if pred_boxes is not None and len(pred_boxes):
         keep = np.ones(len(pred_boxes), bool) if pred_scores is None \
             else pred_scores >= score_thr
     canvas = img
     if gt_boxes is not None and len(gt_boxes):
-        canvas = draw_boxes_3d(canvas, gt_boxes, cam2img, colors=(0, 255, 0), thickness=1)
+        canvas = draw_boxes_3d(canvas, gt_boxes, cam2img, colors=(0, 255, 0), thickness=1,
+                               plane=plane)
     if keep is not None and keep.any():
         texts = None
         if pred_labels is not None:
@@ -61,14 +70,15 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
         canvas = draw_boxes_3d(canvas, pred_boxes[keep], cam2img,
                                labels=pred_labels[keep] if pred_labels is not None else None,
                                colors=None if pred_labels is not None else (0, 0, 255),
-                               texts=texts)
+                               texts=texts, plane=plane)
     paths['boxes'] = osp.join(out_dir, f'{name}_boxes.png')
     cv2.imwrite(paths['boxes'], canvas)
 
     fig, ax = plt.subplots(figsize=(5, 6))
     plot_bev(ax, gt_boxes, pred_boxes[keep] if keep is not None else None,
              pred_scores[keep] if keep is not None and pred_scores is not None else None,
-             title=f"{name}: bird's-eye view (green GT, red prediction)")
+             title=f"{name}: bird's-eye view (green GT, red prediction)"
+             + (', ground frame' if plane is not None else ''), plane=plane)
     paths['bev'] = osp.join(out_dir, f'{name}_bev.png')
     fig.savefig(paths['bev'], dpi=90, bbox_inches='tight')
     plt.close(fig)
@@ -90,7 +100,8 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
                 over = overlay_attention(img, attn[q], attn_grid)
                 if pred_boxes is not None and q < len(pred_boxes):
                     over = draw_boxes_3d(over, pred_boxes[q:q + 1], cam2img,
-                                         colors=(255, 255, 255), thickness=1)
+                                         colors=(255, 255, 255), thickness=1,
+                                         plane=plane)
                 axes[0, q].imshow(over[..., ::-1])
                 title = f'query {q}'
                 if pred_scores is not None and q < len(pred_scores):
