@@ -8,7 +8,7 @@ PY := $(abspath $(VENV))/bin/python
 endif
 export PYTHONHASHSEED ?= 0
 
-.PHONY: install test test-all demo demo-quick clean-demo
+.PHONY: install test test-slow test-all demo demo-quick clean-demo
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -19,6 +19,11 @@ install: $(PY)
 # pytest's exit code 5 (no test collected) counts as a failure.
 test: install
 	@$(PY) -m pytest -q tests -m "not slow" -p no:cacheprovider; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "[test] no test was collected"; exit 1; fi; exit $$rc
+
+# the slow tests only (CI runs them after `make test`)
+test-slow: install
+	@$(PY) -m pytest -q tests -m slow -p no:cacheprovider; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "[test] no test was collected"; exit 1; fi; exit $$rc
 
 test-all: install

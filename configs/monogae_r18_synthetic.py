@@ -29,6 +29,8 @@ train_cfg = dict(type='EpochBasedTrainLoop', max_epochs=max_epochs, val_interval
 optim_wrapper = dict(optimizer=dict(lr=5e-4), clip_grad=dict(max_norm=1.0))
 param_scheduler = [
     dict(type='MultiStepLR', begin=0, end=max_epochs, by_epoch=True, milestones=[40, 52],
-         gamma=0.1)
+         gamma=0.1),
+    # linear warm-up over the first iterations (start_factor=1.0 turns it off)
+    dict(type='LinearLR', start_factor=1.0, by_epoch=False, begin=0, end=30),
 ]
 default_hooks = dict(logger=dict(interval=10), checkpoint=dict(interval=20))

@@ -54,8 +54,8 @@ def test_inferencer_on_arrays(tiny):
     # 2D boxes come back in the original image's pixels
     assert r['bboxes'][:, 2].max() <= 480 * 1.5
     # bf16 autocast: same number of finite predictions, depths close to fp32's
-    fast = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'), score_thr=0.0,
-                             amp=True)
+    fast = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'),
+                             denorm=str(d / 'denorm.txt'), score_thr=0.0, amp=True)
     rb = fast(img)[0]
     assert len(rb['scores']) == n and np.isfinite(rb['bboxes_3d']).all()
     assert abs(np.median(rb['bboxes_3d'][:, 2]) - np.median(r['bboxes_3d'][:, 2])) < \

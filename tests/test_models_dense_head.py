@@ -91,7 +91,7 @@ def test_query_selection_takes_local_maxima_in_score_order():
 
 
 def test_two_stage_losses_gradients_and_both_outputs():
-    model = _model(reg_radius=1)
+    model = _model(reg_radius=1, fuse_levels=(0, 1, 2))
     model.train()
     with torch.no_grad():
         for p in model.parameters():
@@ -143,5 +143,11 @@ def test_ground_prior_starts_at_the_calibrated_plane_and_follows_it():
     meta.pop('denorm')
     ds[0].set_metainfo(meta)
     del ds[0].denorm  # metainfo keys are attributes of the data sample
+    # inference without calibration falls back to the fixed default plane (logged);
+    # training without it is an error
+    planes = model.ground_prior_planes(ds, feats[0])
+    assert torch.allclose(planes[0], torch.tensor([0.0, -1.0, 0.0, 5.0]))
+    assert torch.allclose(planes[1], tilted, atol=1e-6)
+    model.train()
     with pytest.raises(KeyError, match='denorm'):
         model.ground_prior_planes(ds, feats[0])

@@ -43,6 +43,10 @@ class InferenceGraph(nn.Module):
 
     def __init__(self, model: nn.Module, data_samples: List) -> None:
         super().__init__()
+        if (getattr(model, 'test_cfg', None) or {}).get('output', 'decoder') != 'decoder':
+            raise ValueError("export: only test_cfg.output='decoder' is exported (the "
+                             "dense proposal outputs need the local-maximum selection "
+                             "in Python)")
         self.model = model
         self.data_samples = data_samples
         self.metas = [ds.metainfo for ds in data_samples]
@@ -52,6 +56,9 @@ class InferenceGraph(nn.Module):
         feats = m.extract_feat(imgs)
         head_in, ground_out = m.forward_transformer(feats, self.data_samples,
                                                     tuple(imgs.shape[-2:]))
+        # the decoder's outputs are exported (a proposal head's dense outputs only
+        # select the queries)
+        head_in.pop('dense_outs', None)
         outs = m.bbox_head(**head_in, last_only=True, batch_img_metas=self.metas)
         res = [outs[k][0] for k in OUTPUT_NAMES[:-1]]
         gmap = ground_out.get('ground_map')

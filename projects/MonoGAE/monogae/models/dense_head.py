@@ -25,7 +25,7 @@ Frames: cells are on the padded network input (stride ``in_w / w`` x ``in_h / h`
 pixels); centres and extents are normalised by the unpadded ``img_shape`` (W, H) as
 in :mod:`monogae.models.coder`.
 """
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -50,6 +50,9 @@ class DenseProposalHead(BaseModule):
         num_classes (int): object classes (set by the detector from its head).
         embed_dims (int): channels of the encoder memory (set by the detector).
         level (int): encoder level of the dense predictions (0 = stride 8).
+        fuse_levels (Sequence[int], optional): encoder levels added to ``level``
+            (nearest-resized, as the ground module fuses the neck levels): deeper
+            context on the fine grid.  None: ``level`` alone.
         num_convs (int): 3x3 conv + ReLU layers before the 1x1 outputs.
         num_angle_bins (int): heading bins (as the decoder head).
         depth_bias_init (float): initial depth (metres).
@@ -59,6 +62,8 @@ class DenseProposalHead(BaseModule):
         loss_heatmap (dict): ``mmdet.GaussianFocalLoss``.
         reg_loss_weight (float): factor on the regression losses taken from the
             decoder head.
+        reg_loss_weights (dict, optional): extra per-loss factors on top, e.g.
+            ``dict(loss_center=4.0)`` (names as the decoder head's losses).
         nms_kernel (int): max-pool kernel of the local-maximum selection.
     """
 
@@ -66,6 +71,7 @@ class DenseProposalHead(BaseModule):
                  num_classes: int = 3,
                  embed_dims: int = 256,
                  level: int = 0,
+                 fuse_levels: Optional[Sequence[int]] = None,
                  num_convs: int = 1,
                  num_angle_bins: int = 12,
                  depth_bias_init: float = 30.0,
@@ -73,17 +79,20 @@ class DenseProposalHead(BaseModule):
                  min_overlap: float = 0.7,
                  loss_heatmap: dict = dict(type='mmdet.GaussianFocalLoss', loss_weight=1.0),
                  reg_loss_weight: float = 1.0,
+                 reg_loss_weights: Optional[dict] = None,
                  nms_kernel: int = 3,
                  init_cfg=None) -> None:
         super().__init__(init_cfg=init_cfg)
         self.num_classes = num_classes
         self.embed_dims = embed_dims
         self.level = level
+        self.fuse_levels = tuple(l for l in (fuse_levels or ()) if l != level)
         self.num_angle_bins = num_angle_bins
         self.depth_bias_init = depth_bias_init
         self.reg_radius = int(reg_radius)
         self.min_overlap = min_overlap
         self.reg_loss_weight = reg_loss_weight
+        self.reg_loss_weights = dict(reg_loss_weights or {})
         if nms_kernel % 2 != 1:
             raise ValueError(f'nms_kernel must be odd, got {nms_kernel}')
         self.nms_kernel = nms_kernel
@@ -118,11 +127,16 @@ class DenseProposalHead(BaseModule):
     # ------------------------------------------------------------------ forward
     def level_feature(self, memory: Tensor, spatial_shapes: Tensor,
                       level_start_index: Tensor) -> Tensor:
-        """Tokens of ``level`` as a map (B, C, h, w)."""
-        h, w = (int(v) for v in spatial_shapes[self.level])
-        start = int(level_start_index[self.level])
-        tokens = memory[:, start:start + h * w]
-        return tokens.transpose(1, 2).reshape(memory.shape[0], -1, h, w)
+        """Tokens of ``level`` as a map (B, C, h, w) (plus the ``fuse_levels``)."""
+        def as_map(lvl):
+            h, w = (int(v) for v in spatial_shapes[lvl])
+            start = int(level_start_index[lvl])
+            tokens = memory[:, start:start + h * w]
+            return tokens.transpose(1, 2).reshape(memory.shape[0], -1, h, w)
+        fmap = as_map(self.level)
+        for lvl in self.fuse_levels:
+            fmap = fmap + F.interpolate(as_map(lvl), size=fmap.shape[-2:], mode='nearest')
+        return fmap
 
     def forward(self, memory: Tensor, spatial_shapes: Tensor, level_start_index: Tensor,
                 batch_img_metas: List[dict], bbox_head, ground_map: Optional[Tensor] = None
@@ -240,7 +254,8 @@ class DenseProposalHead(BaseModule):
         losses = dict(loss_heatmap=self.loss_heatmap(pred, heat, avg_factor=avg))
         outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride')}
         reg = bbox_head.loss_matched(outs, b_idx, c_idx, g_idx, gts, metas, with_cls=False)
-        losses.update({k: v * self.reg_loss_weight for k, v in reg.items()})
+        losses.update({k: v * self.reg_loss_weight * self.reg_loss_weights.get(k, 1.0)
+                       for k, v in reg.items()})
         return {f'enc.{k}': v for k, v in losses.items()}
 
     def predictions(self, dense: Dict[str, Tensor]) -> Dict[str, Tensor]:

@@ -21,10 +21,12 @@ possibly flipped input; ``metainfo['flip']`` tells).  The ground cross-attention
 weights of the last forward are returned by :meth:`MonoGAE.get_ground_attn_weights`.
 """
 import copy
+import logging
 from typing import Dict, List, Optional, Tuple, Union
 
 import torch
 import torch.nn.functional as F
+from mmengine.logging import print_log
 from mmengine.model import xavier_init
 from mmdet.models.layers import SinePositionalEncoding
 from mmdet3d.models.detectors import Base3DDetector
@@ -94,6 +96,9 @@ class MonoGAE(Base3DDetector):
         proposal_head (dict, optional): ``DenseProposalHead``: dense supervision of
             the encoder's tokens and top-k query selection (two-stage); None keeps
             the learnable queries of the paper.
+        cnn_autocast (str, optional): ``'bf16'`` runs backbone and neck under bf16
+            autocast on CPU (training and inference; their outputs are cast back to
+            float32, the transformer, heads and losses stay in float32); None: fp32.
         ground_prior (str, optional): ``'denorm'`` predicts the plane map as a
             residual on the frame's calibrated plane (``metainfo['denorm']``, also
             at test time: roadside cameras are calibrated); None starts from the
@@ -115,6 +120,7 @@ class MonoGAE(Base3DDetector):
                  with_box_refine: bool = True,
                  proposal_head: Optional[dict] = None,
                  ground_prior: Optional[str] = None,
+                 cnn_autocast: Optional[str] = None,
                  train_cfg: Optional[dict] = None,
                  test_cfg: Optional[dict] = None,
                  data_preprocessor: Optional[dict] = None,
@@ -159,6 +165,9 @@ class MonoGAE(Base3DDetector):
         if ground_prior not in (None, 'denorm'):
             raise ValueError(f"ground_prior must be None or 'denorm', got {ground_prior!r}")
         self.ground_prior = ground_prior
+        if cnn_autocast not in (None, 'bf16'):
+            raise ValueError(f"cnn_autocast must be None or 'bf16', got {cnn_autocast!r}")
+        self.cnn_autocast = cnn_autocast
         if ground_prior is not None and (self.ground_module is None or
                                          self.ground_module.out_channels != 4):
             raise ValueError("ground_prior='denorm' needs a ground module predicting "
@@ -177,6 +186,7 @@ class MonoGAE(Base3DDetector):
         self._last_ground_shape: Optional[Tuple[int, int]] = None
         self._channels_last = False
         self._inference_only = False
+        self._warned_no_denorm = False
 
     def init_weights(self) -> None:
         """Deformable-DETR initialisation of the transformer parts (backbone via its
@@ -200,11 +210,16 @@ class MonoGAE(Base3DDetector):
         imgs = batch_inputs['imgs'] if isinstance(batch_inputs, dict) else batch_inputs
         if imgs is None or imgs.dim() != 4:
             raise ValueError('MonoGAE expects inputs["imgs"] of shape (B, 3, H, W)')
-        if self._channels_last:
-            imgs = imgs.contiguous(memory_format=torch.channels_last)
-            feats = [f.contiguous() for f in self.neck(self.backbone(imgs))]
-        else:
-            feats = self.neck(self.backbone(imgs))
+        amp = self.cnn_autocast == 'bf16' and imgs.device.type == 'cpu' and \
+            not torch.is_autocast_enabled('cpu')
+        with torch.autocast('cpu', dtype=torch.bfloat16, enabled=amp):
+            if self._channels_last:
+                imgs = imgs.contiguous(memory_format=torch.channels_last)
+                feats = [f.contiguous() for f in self.neck(self.backbone(imgs))]
+            else:
+                feats = self.neck(self.backbone(imgs))
+        if amp:
+            feats = [f.float() for f in feats]
         if len(feats) < self.num_feature_levels:
             raise ValueError(f'neck gave {len(feats)} levels, num_feature_levels='
                              f'{self.num_feature_levels}')
@@ -309,8 +324,18 @@ class MonoGAE(Base3DDetector):
         for ds in batch_data_samples:
             den = ds.metainfo.get('denorm', None)
             if den is None:
-                raise KeyError(f"sample {ds.metainfo.get('sample_idx', '?')}: "
-                               "ground_prior='denorm' needs metainfo['denorm']")
+                if self.training:
+                    raise KeyError(f"sample {ds.metainfo.get('sample_idx', '?')}: "
+                                   "ground_prior='denorm' needs metainfo['denorm']")
+                # inference on a frame without calibration: the module's fixed
+                # offset (a level camera), said once
+                if not self._warned_no_denorm:
+                    print_log('MonoGAE: a frame has no ground plane (denorm); its plane '
+                              'map starts from the fixed default instead of the '
+                              'calibration (pass denorm for roadside cameras)',
+                              logger='current', level=logging.WARNING)
+                    self._warned_no_denorm = True
+                den = self.ground_module.map_offset
             planes.append(torch.as_tensor(den, dtype=like.dtype,
                                           device=like.device).reshape(4))
         planes = torch.stack(planes)
