@@ -298,9 +298,14 @@ class MonoGAEHead(BaseModule):
             res['depth_ground'], res['log_var_ground'] = g_depth, ground_log_var
             res['ground_valid'] = valid
             # uncertainty-weighted ensemble (inverse variance of the Laplacian scales,
-            # as MonoFlex combines its depth candidates)
+            # as MonoFlex combines its depth candidates).  The weights use the
+            # candidates' log-variances detached: each log-variance is learned by its
+            # own candidate's loss only.  (Measured: when the loss of the fused depth
+            # also trains them, it inflates the direct candidate's variance to move
+            # weight to the ground candidate, which slows the direct depth's own
+            # learning -- a +0.3 m bias after 150 steps on the overfit frames.)
             lv = torch.stack([res['depth_log_var'],
-                              ground_log_var.masked_fill(~valid, 1e4)], -1)
+                              ground_log_var.masked_fill(~valid, 1e4)], -1).detach()
             w = torch.softmax(-2.0 * lv, -1)
             res['depth'] = w[..., 0] * res['depth'] + w[..., 1] * g_depth
             res['depth_log_var'] = -0.5 * torch.logsumexp(-2.0 * lv, -1)
