@@ -16,12 +16,7 @@ SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
 HW = (64, 128)
 
 
-@pytest.fixture(autouse=True, scope='module')
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures('one_thread')
 
 
 def _model(proposal=True, prior='denorm', depth='denorm', seed=0, **head_kw):

@@ -22,14 +22,7 @@ SMALL = osp.join(CFG_DIR, '_base_', 'models', 'monogae_r18_small.py')
 HW = (64, 128)
 
 
-@pytest.fixture(autouse=True, scope='module')
-def _one_thread():
-    # these tests are dominated by small kernels: one intra-op thread avoids OpenMP
-    # spin/wait contention when the 2 cores are shared (several times faster then)
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures('one_thread')
 
 
 def small_model_cfg(**overrides):
