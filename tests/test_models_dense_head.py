@@ -146,3 +146,19 @@ def test_ground_prior_starts_at_the_calibrated_plane_and_follows_it():
     model.train()
     with pytest.raises(KeyError, match='denorm'):
         model.ground_prior_planes(ds, feats[0])
+
+
+def test_paper_config_two_stage_option_builds_and_trains_one_step():
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r50_two_stage.py'))
+    model_cfg = copy.deepcopy(cfg.model)
+    model_cfg.backbone.init_cfg = None  # nothing is downloaded in tests
+    model = MODELS.build(model_cfg)
+    model.init_weights()
+    assert model.proposal_head is not None and model.ground_prior == 'denorm'
+    assert model.num_queries == 100 and model.decoder.num_layers == 3
+    model.train()
+    batch = make_fake_batch(1, HW, num_objects=(2, ), seed=0)
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    assert 'enc.loss_heatmap' in losses and all(
+        torch.isfinite(v).all() for k, v in losses.items() if 'loss' in k)
