@@ -31,3 +31,41 @@ def test_demo_quick_end_to_end(tmp_path):
     assert 'results (synthetic val split)' in proc.stdout
     assert summary['settings']['eval_split'] == 'val' and summary['settings']['epochs'] == 1
     assert summary['settings']['flip'] is True
+    # the learning curve: no validation during the quick run, the final evaluation only
+    curve = summary['learning_curve']
+    assert len(curve) == 1 and curve[0]['epoch'] == 1 and curve[0]['train_seconds'] > 0
+    assert osp.isfile(summary['paths']['learning_curve'])
+
+
+def test_learning_curve_from_scalars_and_plot(tmp_path):
+    """AP against iterations and training seconds from mmengine's scalars.json."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        'demo_tool', osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), 'tools',
+                              'demo.py'))
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    log = tmp_path / 'train' / '20261216_000000' / 'vis_data'
+    log.mkdir(parents=True)
+    recs = [dict(iter=10, time=2.0, loss=5.0), dict(iter=20, time=1.0, loss=4.0),
+            {'Roadside/Car/AP3D_R40_moderate@0.50': 1.5,
+             'Roadside/Car/AP2D_R40_moderate@0.50': 9.0, 'step': 1},
+            dict(iter=30, time=3.0, loss=3.0), dict(iter=40, time=3.0, loss=3.0),
+            {'Roadside/Car/AP3D_R40_moderate@0.50': 4.0,
+             'Roadside/Car/AP2D_R40_moderate@0.50': 20.0, 'step': 2}]
+    (log / 'scalars.json').write_text('\n'.join(json.dumps(r) for r in recs) + '\n{bad\n')
+    rows = demo.learning_curve(str(tmp_path / 'train'), iters_per_epoch=20)
+    assert [r['iteration'] for r in rows] == [20, 40]
+    # 10 x 2.0 + 10 x 1.0 = 30 s after epoch 1; + 20 x 3.0 = 90 s after epoch 2
+    assert [r['train_seconds'] for r in rows] == [30.0, 90.0]
+    assert rows[1]['Car/AP3D_R40_moderate@0.50'] == 4.0
+    assert rows[1]['Car/AP2D_R40_moderate@0.50'] == 20.0
+    png = demo.plot_learning_curve(rows, str(tmp_path / 'curve.png'))
+    assert osp.getsize(png) > 1000
+    assert demo.plot_learning_curve([], str(tmp_path / 'none.png')) is None
+    # the final evaluation is appended unless that epoch was validated already
+    final = {'Roadside/Car/AP3D_R40_moderate@0.50': 5.0, 'Roadside/Car/AP3D_R40_easy@0.50': 1}
+    rows = demo.learning_curve(str(tmp_path / 'train'), 20, final=(3, final))
+    assert rows[-1]['epoch'] == 3 and rows[-1]['Car/AP3D_R40_moderate@0.50'] == 5.0
+    assert rows[-1]['train_seconds'] == 90.0 and 'Car/AP3D_R40_easy@0.50' not in rows[-1]
+    assert len(demo.learning_curve(str(tmp_path / 'train'), 20, final=(2, final))) == 2

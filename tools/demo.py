@@ -83,13 +83,15 @@ def _scalars(train_dir):
     return recs
 
 
-def learning_curve(train_dir, iters_per_epoch):
+def learning_curve(train_dir, iters_per_epoch, final=None):
     """Held-out AP of each validation during training against training length.
 
     One row per validation: ``epoch``, ``iteration`` (= epoch x iterations per epoch),
     ``train_seconds`` (training time up to that epoch, validation excluded: the sum of
     the logged mean step times x the iterations they cover) and every
     ``.../AP3D_R40_moderate@`` / ``AP2D_R40_moderate@`` metric (class/metric keys).
+    ``final = (epoch, metrics)``: the evaluation of the last checkpoint, added as the
+    last row unless a validation of that epoch is already there.
     """
     rows, seconds, last_iter = [], 0.0, 0
     for rec in _scalars(train_dir):
@@ -105,6 +107,12 @@ def learning_curve(train_dir, iters_per_epoch):
             it = int(rec['iter'])
             seconds += float(rec['time']) * max(0, it - last_iter)
             last_iter = it
+    if final is not None and (not rows or rows[-1]['epoch'] != final[0]):
+        row = dict(epoch=final[0], iteration=final[0] * iters_per_epoch,
+                   train_seconds=round(seconds, 1))
+        row.update({k.split('/', 1)[-1]: v for k, v in final[1].items()
+                    if '_R40_moderate@' in k and ('AP3D' in k or 'AP2D' in k)})
+        rows.append(row)
     return rows
 
 
@@ -223,7 +231,6 @@ def main(argv=None):
     from mmengine.config import Config
     batch = Config.fromfile(args.config).train_dataloader.batch_size
     iters_per_epoch = -(-v['frames'] // batch)  # drop_last is off
-    curve = learning_curve(train_dir, iters_per_epoch)
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
         ckpt = f.read().strip()
     metrics_json = osp.join(test_dir, 'metrics.json')
@@ -232,6 +239,7 @@ def main(argv=None):
                         '--cfg-options'] + data_opts + args.cfg_options)
     with open(metrics_json) as f:
         metrics = json.load(f)
+    curve = learning_curve(train_dir, iters_per_epoch, final=(e, metrics))
     curve_png = plot_learning_curve(
         curve, osp.join(wd, 'learning_curve.png'),
         title=f'synthetic {args.eval_split} split, {v["frames"]} training frames, '
