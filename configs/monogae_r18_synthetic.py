@@ -14,7 +14,12 @@ custom_imports = dict(imports=['monogae'], allow_failed_imports=False)
 class_names = ['Car', 'Pedestrian', 'Cyclist']
 model = dict(
     bbox_head=dict(num_classes=len(class_names), class_names=class_names,
-                   depth_bias_init=40.0),
+                   depth_bias_init=40.0,
+                   # heading and 3D size weighted x4 (paper: 1): with features learned
+                   # from scratch the 2D losses otherwise dominate the shared layers
+                   # (docs/learning.md, row E)
+                   loss_angle=dict(type='MultiBinAngleLoss', num_bins=12, loss_weight=4.0),
+                   loss_dim=dict(type='mmdet.L1Loss', loss_weight=4.0)),
     # dense supervision of the encoder's stride-8 tokens + top-k query selection
     # (docs/learning.md: the decisive change for short schedules)
     proposal_head=dict(type='DenseProposalHead', level=0, reg_radius=1,
