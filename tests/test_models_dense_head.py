@@ -162,3 +162,24 @@ def test_paper_config_two_stage_option_builds_and_trains_one_step():
     losses = model.loss(data['inputs'], data['data_samples'])
     assert 'enc.loss_heatmap' in losses and all(
         torch.isfinite(v).all() for k, v in losses.items() if 'loss' in k)
+
+
+def test_cnn_autocast_bf16_keeps_float32_features_and_finite_losses():
+    model = _model(proposal=False, prior=None, depth=None)
+    model.cnn_autocast = 'bf16'
+    batch = make_fake_batch(1, HW, num_objects=(2, ), seed=0)
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    feats = model.extract_feat(data['inputs'])
+    assert all(f.dtype == torch.float32 for f in feats)
+    ref = _model(proposal=False, prior=None, depth=None)
+    ref_feats = ref.extract_feat(data['inputs'])
+    # same weights (same seed): bf16 rounding only
+    rel = (feats[0] - ref_feats[0]).abs().mean() / ref_feats[0].abs().mean()
+    assert 0 < rel < 0.05
+    model.train()
+    losses = model.loss(data['inputs'], data['data_samples'])
+    assert all(torch.isfinite(v).all() for k, v in losses.items() if 'loss' in k)
+    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
+    cfg.cnn_autocast = 'fp16'
+    with pytest.raises(ValueError, match='cnn_autocast'):
+        MODELS.build(cfg)
