@@ -69,3 +69,25 @@ def test_learning_curve_from_scalars_and_plot(tmp_path):
     assert rows[-1]['epoch'] == 3 and rows[-1]['Car/AP3D_R40_moderate@0.50'] == 5.0
     assert rows[-1]['train_seconds'] == 90.0 and 'Car/AP3D_R40_easy@0.50' not in rows[-1]
     assert len(demo.learning_curve(str(tmp_path / 'train'), 20, final=(2, final))) == 2
+
+
+def test_learning_curve_forgets_an_earlier_run_in_the_same_work_dir(tmp_path):
+    """``make demo`` twice in one work dir: the second run's curve only."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        'demo_tool', osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), 'tools',
+                              'demo.py'))
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    ap = 'Roadside/Car/AP3D_R40_moderate@0.50'
+    old = [dict(iter=10, time=9.0), dict(iter=20, time=9.0), {ap: 50.0, 'step': 1},
+           dict(iter=30, time=9.0)]
+    new = [dict(iter=10, time=1.0), dict(iter=20, time=1.0), {ap: 2.0, 'step': 1},
+           dict(iter=30, time=1.0), dict(iter=40, time=1.0), {ap: 3.0, 'step': 2}]
+    for name, recs in (('20261216_000000', old), ('20261216_010000', new)):
+        log = tmp_path / 'train' / name / 'vis_data'
+        log.mkdir(parents=True)
+        (log / 'scalars.json').write_text('\n'.join(json.dumps(r) for r in recs))
+    rows = demo.learning_curve(str(tmp_path / 'train'), iters_per_epoch=20)
+    assert [(r['epoch'], r['train_seconds'], r['Car/AP3D_R40_moderate@0.50'])
+            for r in rows] == [(1, 20.0, 2.0), (2, 40.0, 3.0)]

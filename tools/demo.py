@@ -92,21 +92,31 @@ def learning_curve(train_dir, iters_per_epoch, final=None):
     ``.../AP3D_R40_moderate@`` / ``AP2D_R40_moderate@`` metric (class/metric keys).
     ``final = (epoch, metrics)``: the evaluation of the last checkpoint, added as the
     last row unless a validation of that epoch is already there.
+
+    The log folders of a work dir are read in order; when the iteration counter goes
+    back (a run restarted in the same work dir, or resumed from an earlier
+    checkpoint), what the earlier run logged from that iteration on is dropped.
     """
-    rows, seconds, last_iter = [], 0.0, 0
+    rows, cum = [], {0: 0.0}  # cum: iteration -> training seconds up to it
     for rec in _scalars(train_dir):
         keys = [k for k in rec if '_R40_moderate@' in k and
                 ('AP3D' in k or 'AP2D' in k)]
         if keys:
             epoch = int(rec.get('step'))
-            row = dict(epoch=epoch, iteration=epoch * iters_per_epoch,
-                       train_seconds=round(seconds, 1))
+            it = epoch * iters_per_epoch
+            rows = [r for r in rows if r['epoch'] != epoch]
+            row = dict(epoch=epoch, iteration=it,
+                       train_seconds=round(cum[max(k for k in cum if k <= it)], 1))
             row.update({k.split('/', 1)[-1]: rec[k] for k in keys})
             rows.append(row)
         elif 'iter' in rec and 'time' in rec:
             it = int(rec['iter'])
-            seconds += float(rec['time']) * max(0, it - last_iter)
-            last_iter = it
+            if it <= max(cum):  # restarted or resumed: forget the later history
+                cum = {k: v for k, v in cum.items() if k < it}
+                rows = [r for r in rows if r['iteration'] < it]
+            prev = max(cum)
+            cum[it] = cum[prev] + float(rec['time']) * (it - prev)
+    seconds = cum[max(cum)]
     if final is not None and (not rows or rows[-1]['epoch'] != final[0]):
         row = dict(epoch=final[0], iteration=final[0] * iters_per_epoch,
                    train_seconds=round(seconds, 1))
