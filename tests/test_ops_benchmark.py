@@ -100,14 +100,24 @@ def test_matmul_peak_is_plausible(tool):
     assert 0.1 < peak < 1e5
 
 
-def test_peak_memory_sees_an_allocation(tool):
-    mem = tool.PeakMemory(torch.device('cpu'))
-    mem.reset()
-    base = mem.peak_mb()
-    x = torch.ones(64 * 2**20 // 4)  # 64 MiB, touched
-    x += 1
-    assert mem.peak_mb() - base > 40
-    del x
+def test_peak_memory_sees_an_allocation():
+    # in a fresh process: in this one, what earlier tests left resident (or a reset
+    # that falls back to the lifetime peak) decides whether 64 MiB show
+    code = (
+        'import sys, torch\n'
+        f'sys.path.insert(0, {repr(str(ROOT / "tools"))})\n'
+        'import benchmark as b\n'
+        "mem = b.PeakMemory(torch.device('cpu'))\n"
+        'mem.reset()\n'
+        'base = mem.peak_mb()\n'
+        'x = torch.ones(64 * 2**20 // 4)  # 64 MiB, touched\n'
+        'x += 1\n'
+        'print(mem.method, mem.peak_mb() - base)\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    method, grown = out.stdout.split()[-2:]
+    assert float(grown) > 40, out.stdout
 
 
 def test_msda_flops_counted_analytically(tool):
