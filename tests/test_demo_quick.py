@@ -37,14 +37,19 @@ def test_demo_quick_end_to_end(tmp_path):
     assert osp.isfile(summary['paths']['learning_curve'])
 
 
-def test_learning_curve_from_scalars_and_plot(tmp_path):
-    """AP against iterations and training seconds from mmengine's scalars.json."""
+def _demo_tool():
+    """tools/demo.py as a module (its functions, without running the main job)."""
     import importlib.util
-    spec = importlib.util.spec_from_file_location(
-        'demo_tool', osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), 'tools',
-                              'demo.py'))
+    spec = importlib.util.spec_from_file_location('demo_tool',
+                                                  osp.join(ROOT, 'tools', 'demo.py'))
     demo = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(demo)
+    return demo
+
+
+def test_learning_curve_from_scalars_and_plot(tmp_path):
+    """AP against iterations and training seconds from mmengine's scalars.json."""
+    demo = _demo_tool()
     log = tmp_path / 'train' / '20261216_000000' / 'vis_data'
     log.mkdir(parents=True)
     recs = [dict(iter=10, time=2.0, loss=5.0), dict(iter=20, time=1.0, loss=4.0),
@@ -73,12 +78,7 @@ def test_learning_curve_from_scalars_and_plot(tmp_path):
 
 def test_learning_curve_forgets_an_earlier_run_in_the_same_work_dir(tmp_path):
     """``make demo`` twice in one work dir: the second run's curve only."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(
-        'demo_tool', osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), 'tools',
-                              'demo.py'))
-    demo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(demo)
+    demo = _demo_tool()
     ap = 'Roadside/Car/AP3D_R40_moderate@0.50'
     old = [dict(iter=10, time=9.0), dict(iter=20, time=9.0), {ap: 50.0, 'step': 1},
            dict(iter=30, time=9.0)]
