@@ -25,7 +25,10 @@ model = dict(
     proposal_head=dict(type='DenseProposalHead', level=0, reg_radius=1,
                        depth_bias_init=40.0),
     # the plane map is a residual on the frame's calibrated plane (denorm)
-    ground_prior='denorm')
+    ground_prior='denorm',
+    # test time: scores x depth confidence exp(-sigma) (3D boxes ranked by how sure
+    # their depth is) and per-class 2D NMS of duplicate queries (docs/learning.md)
+    test_cfg=dict(max_per_img=50, score_thr=0.05, depth_score=True, nms_iou_thr=0.5))
 train_dataloader = dict(batch_size=8)
 
 # short CPU schedule: higher lr, 60 epochs, decay at 40 and 52

@@ -115,6 +115,56 @@ def test_two_stage_losses_gradients_and_both_outputs():
             assert torch.isfinite(inst.bboxes_3d.tensor).all()
 
 
+def test_targets_are_encoded_once_per_training_step(monkeypatch):
+    model = _model(reg_radius=1)
+    model.train()
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    calls = []
+    real = model.bbox_head._collect_gt
+    monkeypatch.setattr(model.bbox_head, '_collect_gt',
+                        lambda samples: calls.append(1) or real(samples))
+    losses = model.loss(data['inputs'], data['data_samples'])
+    assert 'enc.loss_heatmap' in losses and 'loss_cls' in losses
+    assert len(calls) == 1
+
+
+def test_depth_score_and_nms_at_test_time():
+    model = _model(reg_radius=1)
+    model.eval()
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    metas = [ds.metainfo for ds in data['data_samples']]
+    with torch.no_grad():
+        head_in, _ = model._run(data['inputs'], data['data_samples'])
+        head_in.pop('dense_outs')
+        outs = model.bbox_head(**head_in, last_only=True, batch_img_metas=metas)
+    outs = {k: v[-1] for k, v in outs.items()}
+    nq = outs['cls'].shape[1]
+    # query 1 duplicates query 0 (same box, lower score, uncertain depth)
+    for key in ('center', 'lrtb', 'depth', 'dim_res', 'angle_cls', 'angle_res'):
+        outs[key][:, 1] = outs[key][:, 0]
+    outs['cls'][:] = -10.0
+    outs['cls'][:, 0, 0], outs['cls'][:, 1, 0] = 3.0, 2.0
+    outs['depth_log_var'][:] = 0.0
+    outs['depth_log_var'][:, 1] = -3.0  # sigma 0.05 m
+    head = model.bbox_head
+    head.test_cfg = dict(max_per_img=nq, score_thr=0.0)
+    plain = head.predict_by_feat(outs, metas)[0][0]
+    assert plain.scores_3d[0] == pytest.approx(torch.sigmoid(torch.tensor(3.0)))
+    head.test_cfg = dict(max_per_img=nq, score_thr=0.0, depth_score=True)
+    ranked = head.predict_by_feat(outs, metas)[0][0]
+    s0 = torch.sigmoid(torch.tensor(3.0)) * torch.exp(torch.tensor(-1.0))
+    s1 = torch.sigmoid(torch.tensor(2.0)) * torch.exp(-torch.exp(torch.tensor(-3.0)))
+    got = dict(zip(ranked.query_index.tolist(), ranked.scores_3d.tolist()))
+    assert got[0] == pytest.approx(float(s0), rel=1e-5)
+    assert got[1] == pytest.approx(float(s1), rel=1e-5)
+    head.test_cfg = dict(max_per_img=nq, score_thr=0.0, nms_iou_thr=0.7)
+    kept = head.predict_by_feat(outs, metas)[0][0]
+    assert 0 in kept.query_index.tolist() and 1 not in kept.query_index.tolist()
+    assert len(kept) < len(plain)
+
+
 def test_ground_prior_starts_at_the_calibrated_plane_and_follows_it():
     model = _model(proposal=False)
     batch = make_fake_batch(2, HW, num_objects=(2, 1), seed=0, cam_height=7.5)

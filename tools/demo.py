@@ -51,6 +51,9 @@ def parse_args(argv=None):
     p.add_argument('--lr', type=float, default=None, help='override the learning rate')
     p.add_argument('--val-interval', type=int, default=None,
                    help='also validate every N epochs (AP against training length)')
+    p.add_argument('--data-from', default=None,
+                   help='work dir of an earlier run of the same variant and seed: reuse its '
+                        'synthetic data and info files (stages 1-2 skipped; A/B runs)')
     p.add_argument('--cfg-options', nargs='+', default=[],
                    help='extra config overrides (key=value) for training and evaluation')
     return p.parse_args(argv)
@@ -155,6 +158,51 @@ def plot_learning_curve(rows, out_png, cls='Car', iou='0.50', title=''):
     return out_png
 
 
+def reuse_data(src, variant, seed):
+    """``(raw, data)`` dirs of an earlier demo work dir ``src``; refuses data made with
+    other settings (its ``summary.json`` or ``raw/synthetic_gt.json`` must agree)."""
+    src = osp.abspath(src)
+    raw, data = osp.join(src, 'raw'), osp.join(src, 'data') + '/'
+    for path in (osp.join(data, 'dair_v2x_i_infos_train.pkl'),
+                 osp.join(data, 'dair_v2x_i_infos_val.pkl')):
+        if not osp.isfile(path):
+            raise SystemExit(f'[demo] --data-from {src}: {path} is missing (run the demo '
+                             'there first)')
+    summary = osp.join(src, 'summary.json')
+    if osp.isfile(summary):
+        with open(summary) as f:
+            try:
+                had = json.load(f).get('settings', {})
+            except json.JSONDecodeError as err:
+                raise SystemExit(f'[demo] --data-from: {summary} is not valid JSON ({err})')
+        for key, want in (('frames', variant['frames']),
+                          ('val_frames', variant['val_frames']),
+                          ('scale', variant['scale']), ('seed', seed)):
+            if key in had and had[key] != want:
+                raise SystemExit(f'[demo] --data-from {src}: its data has {key}='
+                                 f'{had[key]}, this run asks for {want}')
+    return raw, data
+
+
+def schedule_options(schedulers, epochs):
+    """``--cfg-options`` scaling the config's first (epoch-based) scheduler to a run of
+    ``epochs`` epochs: MultiStepLR decays at 80 % of the run; CosineAnnealingLR and
+    LinearLR span the run.  Further schedulers (the iteration-based warm-up) are kept."""
+    first = schedulers[0] if isinstance(schedulers, (list, tuple)) else schedulers
+    key = 'param_scheduler.0' if isinstance(schedulers, (list, tuple)) else \
+        'param_scheduler'
+    kind = first.get('type', '')
+    opts = [f'{key}.end={epochs}']
+    if kind == 'MultiStepLR':
+        opts.append(f'{key}.milestones=[{max(1, int(round(0.8 * epochs)))}]')
+    elif kind == 'CosineAnnealingLR':
+        opts.append(f'{key}.T_max={epochs}')
+    elif kind != 'LinearLR':
+        raise SystemExit(f'[demo] cannot scale a {kind!r} scheduler to {epochs} epochs '
+                         '(MultiStepLR, CosineAnnealingLR, LinearLR)')
+    return opts
+
+
 class Stages:
     """Runs the stages, shows progress, records wall times."""
 
@@ -211,13 +259,18 @@ def main(argv=None):
     print(f'[demo] variant: {"quick" if args.quick else "default"} {v}; work dir {wd}')
 
     st = Stages(total=4)
-    st.run('synthetic data', [py, 'tools/make_synthetic.py', '--format', 'dair-v2x-i',
-                              '--out', raw, '--frames', str(v['frames']),
-                              '--val-frames', str(v['val_frames']), '--seed', str(args.seed),
-                              '--scale', str(v['scale'])])
-    split = osp.join(raw, 'split.json')
-    st.run('convert', [py, 'tools/create_data.py', 'dair-v2x-i', '--root', raw, '--out', data,
-                       '--split-file', split, '--workers', str(args.workers)])
+    if args.data_from:
+        raw, data = reuse_data(args.data_from, v, args.seed)
+        print(f'[demo] stages 1-2 skipped: data of {args.data_from}')
+    else:
+        st.run('synthetic data', [py, 'tools/make_synthetic.py', '--format', 'dair-v2x-i',
+                                  '--out', raw, '--frames', str(v['frames']),
+                                  '--val-frames', str(v['val_frames']),
+                                  '--seed', str(args.seed), '--scale', str(v['scale'])])
+        split = osp.join(raw, 'split.json')
+        st.run('convert', [py, 'tools/create_data.py', 'dair-v2x-i', '--root', raw,
+                           '--out', data, '--split-file', split,
+                           '--workers', str(args.workers)])
     data_opts = data_root_options(data, eval_split=args.eval_split)
     e = v['epochs']
     # the effective settings, used for the run and recorded in summary.json
@@ -225,21 +278,23 @@ def main(argv=None):
     v['val_interval'] = args.val_interval or v['val_interval'] or e + 1
     settings = dict(v, eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
                     seed=args.seed, config=args.config, cfg_options=args.cfg_options)
+    from mmengine.config import Config
+    cfg = Config.fromfile(args.config)
     opts = data_opts + [f'train_cfg.max_epochs={e}',
                         f'train_cfg.val_interval={v["val_interval"]}',
                         f'train_dataloader.num_workers={args.workers}',
-                        # the schedule's decay scaled to the run's length
-                        f'param_scheduler.0.end={e}',
-                        f'param_scheduler.0.milestones=[{max(1, int(round(0.8 * e)))}]',
-                        f'default_hooks.checkpoint.interval={e}'] + args.cfg_options
+                        f'default_hooks.checkpoint.interval={e}'
+                        ] + schedule_options(cfg.param_scheduler, e) + args.cfg_options
     if args.no_flip:
         opts.append('train_dataloader.dataset.pipeline.3.flip_ratio=0.0')
     if args.lr is not None:
         opts.append(f'optim_wrapper.optimizer.lr={args.lr}')
     st.run('train', [py, 'tools/train.py', args.config, '--work-dir', train_dir,
                      '--seed', str(args.seed), '--cfg-options'] + opts)
-    from mmengine.config import Config
-    batch = Config.fromfile(args.config).train_dataloader.batch_size
+    batch = cfg.train_dataloader.batch_size
+    for o in args.cfg_options:  # a batch size given on the command line
+        if o.startswith('train_dataloader.batch_size='):
+            batch = int(o.split('=', 1)[1])
     iters_per_epoch = -(-v['frames'] // batch)  # drop_last is off
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
         ckpt = f.read().strip()

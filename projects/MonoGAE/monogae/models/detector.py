@@ -443,11 +443,13 @@ class MonoGAE(Base3DDetector):
                                'build a fresh model for training')
         head_in, ground_out = self._run(batch_inputs, batch_data_samples)
         dense = head_in.pop('dense_outs', None)
-        losses = self.bbox_head.loss(**head_in, batch_data_samples=batch_data_samples)
+        # the batch's targets, encoded once for the decoder head and the proposal head
+        gts = self.bbox_head._collect_gt(batch_data_samples)
+        losses = self.bbox_head.loss(**head_in, batch_data_samples=batch_data_samples,
+                                     gts=gts)
         if dense is not None:
             losses.update(self.proposal_head.loss(
-                dense, self.bbox_head._collect_gt(batch_data_samples),
-                [ds.metainfo for ds in batch_data_samples], self.bbox_head))
+                dense, gts, [ds.metainfo for ds in batch_data_samples], self.bbox_head))
         if self.ground_module is not None:
             losses.update(self.ground_module.loss(ground_out['ground_map'],
                                                   batch_data_samples))

@@ -89,7 +89,12 @@ class MonoGAEHead(BaseModule):
             ``'denorm'`` when the model has no plane map) or ``'denorm'``.
         ground_stride (int): stride of the plane map on the (padded) input.
         loss_* (dict): loss configs.  train_cfg (dict): ``assigner``.
-        test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``.
+        test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
+            ``depth_score`` (bool, default False): multiply each score by the depth
+            confidence ``exp(-sigma)``, ``sigma = exp(depth_log_var)`` the Laplacian
+            scale in metres (GUPNet / MonoDLE rank 3D boxes this way); ``nms_iou_thr``
+            (float, optional): per-class NMS of the decoded 2D boxes (duplicates
+            of one object among the queries).
     """
 
     def __init__(self,
@@ -444,16 +449,19 @@ class MonoGAEHead(BaseModule):
         return losses
 
     def loss(self, hidden_states: Tensor, references: Tensor,
-             batch_data_samples: List, ground_map: Optional[Tensor] = None
-             ) -> Dict[str, Tensor]:
-        """Losses of the last layer (``loss_*``) and auxiliary layers (``d{i}.loss_*``)."""
+             batch_data_samples: List, ground_map: Optional[Tensor] = None,
+             gts: Optional[List[Dict[str, Tensor]]] = None) -> Dict[str, Tensor]:
+        """Losses of the last layer (``loss_*``) and auxiliary layers (``d{i}.loss_*``).
+        ``gts``: the batch's targets from :meth:`_collect_gt` when the caller has them
+        already (the detector encodes them once for this head and its proposal head)."""
         outs = self(hidden_states, references, ground_map=ground_map,
                     batch_img_metas=[ds.metainfo for ds in batch_data_samples])
-        return self.loss_by_feat(outs, batch_data_samples)
+        return self.loss_by_feat(outs, batch_data_samples, gts=gts)
 
-    def loss_by_feat(self, outs: Dict[str, Tensor],
-                     batch_data_samples: List) -> Dict[str, Tensor]:
-        gts = self._collect_gt(batch_data_samples)
+    def loss_by_feat(self, outs: Dict[str, Tensor], batch_data_samples: List,
+                     gts: Optional[List[Dict[str, Tensor]]] = None) -> Dict[str, Tensor]:
+        if gts is None:
+            gts = self._collect_gt(batch_data_samples)
         metas = [ds.metainfo for ds in batch_data_samples]
         num_layers = outs['cls'].shape[0]
         losses = dict()
@@ -495,6 +503,9 @@ class MonoGAEHead(BaseModule):
             scores, idx = scores[keep], idx[keep]
             q = torch.div(idx, k, rounding_mode='floor')
             labels = idx % k
+            if self.test_cfg.get('depth_score', False):
+                sigma = outs['depth_log_var'][b, q].clamp(max=10.0).exp()
+                scores = scores * torch.exp(-sigma)
             center, lrtb = outs['center'][b, q], outs['lrtb'][b, q]
             depth = outs['depth'][b, q]
             dims = self.mean_size[labels] + outs['dim_res'][b, q]
@@ -507,6 +518,14 @@ class MonoGAEHead(BaseModule):
             cam2img = as_cam2img_tensor(meta['cam2img'], center, name='cam2img')
             boxes3d, boxes2d = decode_boxes(center, lrtb, depth, dims, alpha, cam2img,
                                             meta['img_shape'])
+            nms_thr = self.test_cfg.get('nms_iou_thr', None)
+            if nms_thr is not None and len(scores):
+                from mmcv.ops import batched_nms
+                _, keep = batched_nms(boxes2d, scores, labels,
+                                      dict(type='nms', iou_threshold=float(nms_thr)))
+                keep = keep.sort().values
+                boxes3d, boxes2d, scores, labels, q = (boxes3d[keep], boxes2d[keep],
+                                                       scores[keep], labels[keep], q[keep])
             if rescale:
                 bboxes_3d, boxes2d = boxes_to_original(
                     boxes3d, boxes2d, bool(meta.get('flip', False)),
