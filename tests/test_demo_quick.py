@@ -91,3 +91,44 @@ def test_learning_curve_forgets_an_earlier_run_in_the_same_work_dir(tmp_path):
     rows = demo.learning_curve(str(tmp_path / 'train'), iters_per_epoch=20)
     assert [(r['epoch'], r['train_seconds'], r['Car/AP3D_R40_moderate@0.50'])
             for r in rows] == [(1, 20.0, 2.0), (2, 40.0, 3.0)]
+
+
+def test_schedule_options_scale_each_scheduler_kind_to_the_run():
+    demo = _demo_tool()
+    warm = dict(type='LinearLR', start_factor=1.0, by_epoch=False, begin=0, end=30)
+    ms = [dict(type='MultiStepLR', begin=0, end=60, milestones=[40, 52]), warm]
+    assert demo.schedule_options(ms, 6) == ['param_scheduler.0.end=6',
+                                            'param_scheduler.0.milestones=[5]']
+    cos = [dict(type='CosineAnnealingLR', begin=0, end=60, T_max=60), warm]
+    assert demo.schedule_options(cos, 20) == ['param_scheduler.0.end=20',
+                                              'param_scheduler.0.T_max=20']
+    assert demo.schedule_options(dict(type='LinearLR', end=60), 3) == ['param_scheduler.end=3']
+    import pytest
+    with pytest.raises(SystemExit, match='PolyLR'):
+        demo.schedule_options([dict(type='PolyLR')], 6)
+    # the cosine A/B config's scheduler is one the demo can scale
+    from mmengine.config import Config
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
+                                   'r18_synthetic_cosine.py'))
+    assert demo.schedule_options(cfg.param_scheduler, 6)[1] == 'param_scheduler.0.T_max=6'
+
+
+def test_data_from_reuses_matching_data_and_refuses_other_settings(tmp_path):
+    import pytest
+    demo = _demo_tool()
+    variant = dict(frames=400, val_frames=100, scale=0.25)
+    src = tmp_path / 'earlier'
+    with pytest.raises(SystemExit, match='dair_v2x_i_infos_train.pkl is missing'):
+        demo.reuse_data(str(src), variant, 0)
+    (src / 'data').mkdir(parents=True)
+    for split in ('train', 'val'):
+        (src / 'data' / f'dair_v2x_i_infos_{split}.pkl').write_bytes(b'')
+    raw, data = demo.reuse_data(str(src), variant, 0)
+    assert raw == str(src / 'raw') and data == str(src / 'data') + '/'
+    (src / 'summary.json').write_text(json.dumps(dict(settings=dict(
+        frames=400, val_frames=100, scale=0.25, seed=1))))
+    with pytest.raises(SystemExit, match='seed=1'):
+        demo.reuse_data(str(src), variant, 0)
+    (src / 'summary.json').write_text('{not json')
+    with pytest.raises(SystemExit, match='not valid JSON'):
+        demo.reuse_data(str(src), variant, 0)

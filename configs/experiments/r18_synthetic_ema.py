@@ -3,7 +3,7 @@
 # checkpoint's state_dict use the averaged weights).
 _base_ = ['../monogae_r18_synthetic.py']
 custom_hooks = [
-    dict(type='EMAHook', ema_type='mmdet.ExpMomentumEMA', momentum=0.01, gamma=100,
+    dict(type='EMAHook', ema_type='mmdet.ExpMomentumEMA', momentum=0.01, gamma=50,
          update_buffers=True,
          priority=49),
 ]
