@@ -233,3 +233,27 @@ def test_cnn_autocast_bf16_keeps_float32_features_and_finite_losses():
     cfg.cnn_autocast = 'fp16'
     with pytest.raises(ValueError, match='cnn_autocast'):
         MODELS.build(cfg)
+
+
+@pytest.mark.parametrize('pitch_deg,roll_deg', [(0.0, 0.0), (15.0, 1.5)])
+def test_ground_depth_candidate_is_exact_for_boxes_on_a_pitched_plane(pitch_deg, roll_deg):
+    """The ray through the projected gravity centre (mmdet3d's: bottom centre - h/2 along
+    the camera's y) meets the raised plane at that centre's depth."""
+    import numpy as np
+    from monogae.ground import pose_to_plane
+    head = _model(depth='denorm').bbox_head
+    plane = pose_to_plane(6.0, pitch_deg, roll_deg, degrees=True)
+    cam = np.array([[500., 0, 240, 0], [0, 500., 135, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    rng = np.random.default_rng(0)
+    x, z = rng.uniform(-8, 8, 6), rng.uniform(10, 80, 6)
+    y = -(plane[3] + plane[0] * x + plane[2] * z) / plane[1]
+    h = rng.uniform(1.4, 3.5, 6)
+    grav = np.stack([x, y - h / 2, z], 1)
+    uv = grav @ cam[:3, :3].T
+    uv = uv[:, :2] / uv[:, 2:]
+    center = torch.tensor(uv / [480.0, 288.0], dtype=torch.float32)[None, None]
+    metas = [dict(img_shape=(288, 480), cam2img=cam.tolist(), denorm=plane.tolist())]
+    depth, valid = head.ground_depth(center, torch.tensor(h, dtype=torch.float32)[None, None],
+                                     metas)
+    assert valid.all()
+    np.testing.assert_allclose(depth[0, 0].numpy(), z, rtol=1e-4)

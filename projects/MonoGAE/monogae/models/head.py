@@ -11,8 +11,8 @@ Per query and decoder layer (MonoDETR's conventions where the paper is silent):
   the Laplacian uncertainty loss.  With ``depth_from_ground`` the depth is, as in
   MonoDETR, the mean of several estimates: the direct one and the ground-plane depth of
   the query (the ray through the predicted projected centre meets the ground plane at
-  that pixel raised by half the predicted 3D height, i.e. the plane of gravity centres;
-  Eq. 5 of the paper).  The plane comes from the ground predictor's plane map sampled at
+  that pixel raised to the plane of gravity centres, ``-n_y h / 2`` for a box of height
+  ``h`` upright in the camera's y; Eq. 5 of the paper).  The plane comes from the ground predictor's plane map sampled at
   the centre (``'pred'``; MonoDETR samples its predicted depth map there instead) or
   from the frame's calibrated plane ``denorm`` (``'denorm'``);
 * 3D size (MLP, 3 outputs): residual ``(l, h, w)`` added to the class mean size
@@ -253,8 +253,11 @@ class MonoGAEHead(BaseModule):
             plane = torch.stack(planes)[None, :, None, :].expand(L, B, Q, 4)
         norm = plane[..., :3].norm(dim=-1, keepdim=True).clamp(min=1e-6)
         plane = plane / norm
-        # gravity centres lie half the height above the ground: n.p + d = h / 2
-        plane = torch.cat([plane[..., :3], plane[..., 3:] - 0.5 * height[..., None]], -1)
+        # the gravity centre is half the height above the bottom centre along the camera's
+        # -y (mmdet3d's camera boxes, the targets' convention), so n.g + d = -n_y h / 2
+        # (= h / 2 only for a level camera; n_y < 0 for a normal pointing up)
+        lift = 0.5 * height[..., None] * (-plane[..., 1:2])
+        plane = torch.cat([plane[..., :3], plane[..., 3:] - lift], -1)
         _, depth, valid = backproject_to_plane(uv, cams[None, :, None], plane,
                                                min_depth=0.5, max_depth=300.0,
                                                fill_value=0.0)
