@@ -26,6 +26,9 @@ def tiny(tmp_path_factory):
         if step['type'] == 'ResizeMono3D':
             step['scale'] = (192, 96)
     cfg.model.test_cfg.score_thr = 0.0
+    # the fp32 / bf16 comparison below counts predictions: the NMS of an untrained
+    # model's near-identical boxes depends on bf16 rounding
+    cfg.model.test_cfg.nms_iou_thr = None
     cfg_path = str(d / 'cfg.py')
     cfg.dump(cfg_path)
     torch.manual_seed(0)

@@ -257,3 +257,21 @@ def test_ground_depth_candidate_is_exact_for_boxes_on_a_pitched_plane(pitch_deg,
                                      metas)
     assert valid.all()
     np.testing.assert_allclose(depth[0, 0].numpy(), z, rtol=1e-4)
+
+
+def test_thresholds_apply_to_the_class_probability_with_depth_score():
+    from mmengine.structures import InstanceData
+    from monogae.models.head import threshold_scores
+    model = _model(reg_radius=1)
+    model.eval()
+    model.test_cfg = dict(max_per_img=10, score_thr=0.0, depth_score=True)
+    model.bbox_head.test_cfg = model.test_cfg
+    batch = make_fake_batch(1, HW, num_objects=(3, ), seed=3)
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    with torch.no_grad():
+        inst = model.predict(data['inputs'], data['data_samples'])[0].pred_instances_3d
+    assert 'cls_scores' in inst
+    assert (inst.scores_3d < inst.cls_scores).all()  # x exp(-sigma), sigma > 0
+    assert torch.equal(threshold_scores(inst), inst.cls_scores)
+    plain = InstanceData(scores_3d=torch.tensor([0.3]))
+    assert torch.equal(threshold_scores(plain), plain.scores_3d)

@@ -214,8 +214,9 @@ class MonoGAEInferencer:
         return traced, diff, data
 
     def _to_dict(self, sample, format_kitti_line):
+        from ..models.head import threshold_scores
         p3 = sample.pred_instances_3d
-        keep = (p3.scores_3d >= self.score_thr).cpu().numpy()
+        keep = (threshold_scores(p3) >= self.score_thr).cpu().numpy()
         boxes = p3.bboxes_3d.tensor.float().cpu().numpy()[keep]  # (bf16 under amp)
         scores = p3.scores_3d.float().cpu().numpy()[keep]
         labels = p3.labels_3d.cpu().numpy()[keep]

@@ -47,7 +47,15 @@ from torch import Tensor, nn
 from .coder import (as_cam2img_tensor, bin_to_angle, boxes_to_original,
                     center_lrtb_to_xyxy, decode_boxes, depth_to_logit, encode_targets)
 
-__all__ = ['MonoGAEHead']
+__all__ = ['MonoGAEHead', 'threshold_scores']
+
+
+def threshold_scores(instances) -> Tensor:
+    """The scores a detection threshold applies to: the class probability
+    ``cls_scores`` when the predictions have it (``scores_3d`` may also hold the depth
+    confidence, ``test_cfg.depth_score``, which ranks boxes for the AP but is not a
+    probability of an object), else ``scores_3d``."""
+    return instances.cls_scores if 'cls_scores' in instances else instances.scores_3d
 
 # KITTI-style mean sizes (l, h, w) in metres
 _DEFAULT_MEAN_SIZE = {
@@ -92,7 +100,8 @@ class MonoGAEHead(BaseModule):
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
             ``depth_score`` (bool, default False): multiply each score by the depth
             confidence ``exp(-sigma)``, ``sigma = exp(depth_log_var)`` the Laplacian
-            scale in metres (GUPNet / MonoDLE rank 3D boxes this way); ``nms_iou_thr``
+            scale in metres (GUPNet / MonoDLE rank 3D boxes this way; the class
+            probability stays in ``cls_scores``, see :func:`threshold_scores`); ``nms_iou_thr``
             (float, optional): per-class NMS of the decoded 2D boxes (duplicates
             of one object among the queries).
     """
@@ -506,6 +515,7 @@ class MonoGAEHead(BaseModule):
             scores, idx = scores[keep], idx[keep]
             q = torch.div(idx, k, rounding_mode='floor')
             labels = idx % k
+            cls_scores = scores
             if self.test_cfg.get('depth_score', False):
                 sigma = outs['depth_log_var'][b, q].clamp(max=10.0).exp()
                 scores = scores * torch.exp(-sigma)
@@ -524,11 +534,12 @@ class MonoGAEHead(BaseModule):
             nms_thr = self.test_cfg.get('nms_iou_thr', None)
             if nms_thr is not None and len(scores):
                 from mmcv.ops import batched_nms
-                _, keep = batched_nms(boxes2d, scores, labels,
+                _, keep = batched_nms(boxes2d.float(), scores.float(), labels,
                                       dict(type='nms', iou_threshold=float(nms_thr)))
                 keep = keep.sort().values
-                boxes3d, boxes2d, scores, labels, q = (boxes3d[keep], boxes2d[keep],
-                                                       scores[keep], labels[keep], q[keep])
+                boxes3d, boxes2d, scores, labels, q, cls_scores = (
+                    boxes3d[keep], boxes2d[keep], scores[keep], labels[keep], q[keep],
+                    cls_scores[keep])
             if rescale:
                 bboxes_3d, boxes2d = boxes_to_original(
                     boxes3d, boxes2d, bool(meta.get('flip', False)),
@@ -539,6 +550,9 @@ class MonoGAEHead(BaseModule):
             r3 = InstanceData()
             r3.bboxes_3d = bboxes_3d
             r3.scores_3d = scores
+            # the class probability alone: what drawing and inference thresholds apply
+            # to (with depth_score, scores_3d also holds the depth confidence)
+            r3.cls_scores = cls_scores
             r3.labels_3d = labels
             r3.depth_log_var = outs['depth_log_var'][b, q]
             # the depth candidates (z of the gravity centre, metres; a flip keeps z)

@@ -128,6 +128,7 @@ class MonoGAEVisualizationHook(Hook):
             if cam2img is None:
                 cam2img = _get(sample, 'cam2img')
             pred = sample.pred_instances_3d
+            from ..models.head import threshold_scores
             order = np.argsort(-pred.scores_3d.detach().cpu().numpy()) \
                 if len(pred.scores_3d) else np.zeros(0, int)
             gt_boxes = None
@@ -151,6 +152,7 @@ class MonoGAEVisualizationHook(Hook):
             render_sample(self._out_dir(runner, mode), name, img, cam2img,
                           pred_boxes=pred.bboxes_3d.tensor[order], pred_scores=pred.scores_3d[order],
                           pred_labels=pred.labels_3d[order], gt_boxes=gt_boxes,
+                          pred_threshold_scores=threshold_scores(pred)[order],
                           pred_ground_map=pred_map, gt_ground_map=gt_map,
                           gt_ground_mask=gt_mask,
                           ground_attn=attn, attn_grid=grid, score_thr=self.score_thr,
