@@ -29,7 +29,10 @@ model = dict(
     # test time: scores x depth confidence exp(-sigma) (3D boxes ranked by how sure
     # their depth is) and per-class 2D NMS of duplicate queries (docs/learning.md)
     test_cfg=dict(max_per_img=50, score_thr=0.05, depth_score=True, nms_iou_thr=0.5))
-train_dataloader = dict(batch_size=8)
+# batch 2: four times the updates of batch 8 in about the same training time on a
+# 2-core CPU, and better after the same epochs (docs/learning.md, rows H and J:
+# Car AP2D 28.4 / 40.2 / 49.3 at batch 8 / 4 / 2; the paper: batch 8 on a GPU)
+train_dataloader = dict(batch_size=2)
 
 # short CPU schedule: higher lr, 60 epochs, decay at 40 and 52
 max_epochs = 60
