@@ -187,7 +187,8 @@ def test_hook_draws_ground_aligned_with_the_original_plane(tmp_path, monkeypatch
                                            denorm=flipped.astype(np.float32), flip=True))
     pred = InstanceData()
     pred.bboxes_3d = CameraInstance3DBoxes(torch.tensor([[1.0, 6.5, 25.0, 4.4, 1.5, 1.8, 0.2]]))
-    pred.scores_3d = torch.tensor([0.9])
+    pred.scores_3d = torch.tensor([0.05])  # x depth confidence (test_cfg.depth_score)
+    pred.cls_scores = torch.tensor([0.9])
     pred.labels_3d = torch.tensor([0])
     sample.pred_instances_3d = pred
     calls = []
@@ -209,6 +210,8 @@ def test_hook_draws_ground_aligned_with_the_original_plane(tmp_path, monkeypatch
     assert len(calls) == 2
     np.testing.assert_allclose(calls[0]['plane'], g, atol=1e-6)
     assert calls[0]['ground_aligned'] and calls[1]['plane'] is None
+    # drawn and labelled with the class probability, not the lower 3D score
+    assert float(calls[0]['pred_scores'][0]) == pytest.approx(0.9)
     assert osp.isfile(tmp_path / 'vis' / 'f0_boxes.png')
 
 

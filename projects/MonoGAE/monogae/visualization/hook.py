@@ -150,9 +150,11 @@ class MonoGAEVisualizationHook(Hook):
                 gt_map, gt_mask = _target_ground_map(sample, gt_boxes, tuple(pred_map.shape[-2:]))
             name = osp.splitext(osp.basename(img_path))[0]
             render_sample(self._out_dir(runner, mode), name, img, cam2img,
-                          pred_boxes=pred.bboxes_3d.tensor[order], pred_scores=pred.scores_3d[order],
+                          pred_boxes=pred.bboxes_3d.tensor[order],
+                          # the class probability is shown and thresholded (the 3D score
+                          # may also hold the depth confidence); boxes in 3D-score order
+                          pred_scores=threshold_scores(pred)[order],
                           pred_labels=pred.labels_3d[order], gt_boxes=gt_boxes,
-                          pred_threshold_scores=threshold_scores(pred)[order],
                           pred_ground_map=pred_map, gt_ground_map=gt_map,
                           gt_ground_mask=gt_mask,
                           ground_attn=attn, attn_grid=grid, score_thr=self.score_thr,
