@@ -193,10 +193,12 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
             ok = np.isfinite(moved).all(1)
             err = np.abs(moved[ok, 2] - gt_all[ok, 2])
             iou = _iou3d(gt_all, np.where(ok[:, None], moved, np.nan))
-            res['rows'].append(dict(source=source, noise_px=float(noise),
-                                    depth_err_median=float(np.median(err)) if len(err) else None,
-                                    depth_err_p90=float(np.percentile(err, 90)) if len(err) else None,
-                                    frac_iou=float(np.mean(iou >= iou_thr))))
+            has = len(err) > 0
+            res['rows'].append(dict(
+                source=source, noise_px=float(noise),
+                depth_err_median=float(np.median(err)) if has else None,
+                depth_err_p90=float(np.percentile(err, 90)) if has else None,
+                frac_iou=float(np.mean(iou >= iou_thr))))
             res['skipped'][source] = int((~ok).sum())
     return res
 

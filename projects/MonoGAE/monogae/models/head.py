@@ -12,9 +12,10 @@ Per query and decoder layer (MonoDETR's conventions where the paper is silent):
   MonoDETR, the mean of several estimates: the direct one and the ground-plane depth of
   the query (the ray through the predicted projected centre meets the ground plane at
   that pixel raised to the plane of gravity centres, ``-n_y h / 2`` for a box of height
-  ``h`` upright in the camera's y; Eq. 5 of the paper).  The plane comes from the ground predictor's plane map sampled at
-  the centre (``'pred'``; MonoDETR samples its predicted depth map there instead) or
-  from the frame's calibrated plane ``denorm`` (``'denorm'``);
+  ``h`` upright in the camera's y; Eq. 5 of the paper).  The plane comes from the
+  ground predictor's plane map sampled at the centre (``'pred'``; MonoDETR samples its
+  predicted depth map there instead) or from the frame's calibrated plane ``denorm``
+  (``'denorm'``);
 * 3D size (MLP, 3 outputs): residual ``(l, h, w)`` added to the class mean size
   (class of the matched ground truth in training, predicted class at test time);
 * heading (MLP, 2 * num_bins outputs): bin logits and per-bin residuals of the
@@ -101,9 +102,9 @@ class MonoGAEHead(BaseModule):
             ``depth_score`` (bool, default False): multiply each score by the depth
             confidence ``exp(-sigma)``, ``sigma = exp(depth_log_var)`` the Laplacian
             scale in metres (GUPNet / MonoDLE rank 3D boxes this way; the class
-            probability stays in ``cls_scores``, see :func:`threshold_scores`); ``nms_iou_thr``
-            (float, optional): per-class NMS of the decoded 2D boxes (duplicates
-            of one object among the queries).
+            probability stays in ``cls_scores``, see :func:`threshold_scores`);
+            ``nms_iou_thr`` (float, optional): per-class NMS of the decoded 2D boxes
+            (duplicates of one object among the queries).
     """
 
     def __init__(self,
