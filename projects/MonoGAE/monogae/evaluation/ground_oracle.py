@@ -28,10 +28,12 @@ from typing import Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from ..ground import normalize_plane, refined_ground_map
+from .kitti_ap import KITTI_DIFFICULTIES
 
 __all__ = ['ground_depth_oracle', 'format_ground_oracle', 'camera_key']
 
-_LEVELS = {'easy': (40.0, 0, 0.15), 'moderate': (25.0, 1, 0.3), 'hard': (25.0, 2, 0.5)}
+_LEVELS = {lv.name: (lv.min_height, lv.max_occlusion, lv.max_truncation)
+           for lv in KITTI_DIFFICULTIES}
 
 
 def camera_key(info: Mapping) -> tuple:
@@ -63,15 +65,12 @@ def _refined(cam, plane, hw, boxes, stride):
 
 
 def _sample(gmap: np.ndarray, uv: np.ndarray, stride: int) -> np.ndarray:
-    """Bilinear plane of map ``gmap`` (Hg, Wg, 4) at pixels ``uv`` (N, 2), renormalised."""
-    hg, wg = gmap.shape[:2]
-    x = np.clip(uv[:, 0] / stride - 0.5, 0, wg - 1)
-    y = np.clip(uv[:, 1] / stride - 0.5, 0, hg - 1)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    x1, y1 = np.minimum(x0 + 1, wg - 1), np.minimum(y0 + 1, hg - 1)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    p = (gmap[y0, x0] * (1 - fx) * (1 - fy) + gmap[y0, x1] * fx * (1 - fy) +
-         gmap[y1, x0] * (1 - fx) * fy + gmap[y1, x1] * fx * fy)
+    """Bilinear plane of map ``gmap`` (Hg, Wg, 4) at pixels ``uv`` (N, 2) (cell centres at
+    ``(c + 0.5) stride``, clamped at the border), renormalised."""
+    from scipy.ndimage import map_coordinates
+    coords = [uv[:, 1] / stride - 0.5, uv[:, 0] / stride - 0.5]
+    p = np.stack([map_coordinates(gmap[..., c], coords, order=1, mode='nearest')
+                  for c in range(gmap.shape[-1])], 1)
     return p / np.linalg.norm(p[:, :3], axis=1, keepdims=True)
 
 

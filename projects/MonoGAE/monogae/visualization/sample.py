@@ -21,7 +21,7 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
                   pred_labels=None, gt_boxes=None, pred_ground_map=None,
                   gt_ground_map=None, gt_ground_mask=None, ground_attn=None,
                   attn_grid=None, score_thr=0.2, class_names=None, num_queries_shown=4,
-                  plane=None, ground_aligned=True, pred_threshold_scores=None):
+                  plane=None, ground_aligned=True):
     """Write the pictures of one frame under ``out_dir`` and return their paths.
 
     Args:
@@ -36,9 +36,8 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
         ground_attn: ``(Q, Hg * Wg)`` ground cross-attention of the shown queries, in
             the order of ``pred_boxes`` (the highest-scoring first).
         attn_grid: ``(Hg, Wg)`` of the attention maps.
-        score_thr, pred_threshold_scores: predictions are drawn where
-            ``pred_threshold_scores`` (default ``pred_scores``; the hook passes the class
-            probability, see ``monogae.models.head.threshold_scores``) >= ``score_thr``.
+        score_thr: predictions are drawn where ``pred_scores`` >= ``score_thr`` (the
+            hook passes the class probability, ``monogae.models.head.threshold_scores``).
     Returns:
         dict kind -> path of the PNGs written.
     """
@@ -56,10 +55,8 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
         plane = plane.astype(np.float64).reshape(4)
     keep = None
     if pred_boxes is not None and len(pred_boxes):
-        thr_scores = pred_scores if pred_threshold_scores is None \
-            else _np(pred_threshold_scores)
-        keep = np.ones(len(pred_boxes), bool) if thr_scores is None \
-            else thr_scores >= score_thr
+        keep = np.ones(len(pred_boxes), bool) if pred_scores is None \
+            else pred_scores >= score_thr
     canvas = img
     if gt_boxes is not None and len(gt_boxes):
         canvas = draw_boxes_3d(canvas, gt_boxes, cam2img, colors=(0, 255, 0), thickness=1,
