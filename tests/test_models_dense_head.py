@@ -275,3 +275,69 @@ def test_thresholds_apply_to_the_class_probability_with_depth_score():
     assert torch.equal(threshold_scores(inst), inst.cls_scores)
     plain = InstanceData(scores_3d=torch.tensor([0.3]))
     assert torch.equal(threshold_scores(plain), plain.scores_3d)
+
+
+def _refine_model(seed=0):
+    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
+    cfg.num_queries = 20
+    cfg.bbox_head.depth_from_ground = 'pred'
+    cfg.bbox_head.refine_proposals = True
+    cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
+    cfg.ground_prior = 'denorm'
+    torch.manual_seed(seed)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    return model
+
+
+def test_refine_proposals_starts_at_the_dense_predictions_and_trains():
+    model = _refine_model()
+    model.eval()
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    with torch.no_grad():
+        # dense predictions far from their initial values: a base worth following
+        conv = model.proposal_head.out_conv
+        conv.bias.add_(torch.randn_like(conv.bias))
+        conv.weight.add_(torch.randn_like(conv.weight) * 0.05)
+        data = model.data_preprocessor(copy.deepcopy(batch), False)
+        head_in, _ = model._run(data['inputs'], data['data_samples'])
+        dense = head_in.pop('dense_outs')
+        outs = model.bbox_head(**head_in,
+                               batch_img_metas=[ds.metainfo for ds in data['data_samples']])
+    sel = model.proposal_head.select_queries(dense, model.num_queries)
+    q = sel['query_index']
+
+    def at(t):
+        return t.gather(1, q[..., None].expand(-1, -1, t.shape[-1])) if t.dim() == 3 \
+            else t.gather(1, q)
+    # every decoder layer starts (residuals ~0) at the selected cell's dense prediction
+    # (the residual layers' weights start at std 1e-3: logits within a few 1e-2)
+    for key, atol, rtol in (('cls', 0.1, 0), ('lrtb', 0.01, 0), ('depth_direct', 0, 0.1),
+                            ('dim_res', 0.1, 0), ('angle_cls', 0.1, 0),
+                            ('angle_res', 0.1, 0), ('center', 1e-3, 0)):
+        ref = at(dense[key])
+        if key == 'center':
+            ref = ref.clamp(1e-4, 1 - 1e-4)  # the reference (a normalised pixel)
+        assert ref.abs().max() > 10 * atol, key  # not trivially close to zero
+        for layer in range(outs[key].shape[0]):
+            assert torch.allclose(outs[key][layer], ref, atol=atol, rtol=rtol), \
+                (key, layer, (outs[key][layer] - ref).abs().max())
+    # ... and the decoder's cross-attention boxes use the same extents
+    assert torch.allclose(sel['reference_lrtb'], at(dense['lrtb']).clamp(1e-4, 1 - 1e-4))
+    # trains: finite losses, gradients for every parameter
+    model.train()
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    total = sum(v for k, v in losses.items() if 'loss' in k)
+    assert torch.isfinite(total)
+    total.backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+
+
+def test_refine_proposals_without_a_proposal_head_is_an_error():
+    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
+    cfg.bbox_head.refine_proposals = True
+    cfg.proposal_head = None
+    with pytest.raises(ValueError, match='refine_proposals'):
+        MODELS.build(cfg)

@@ -29,7 +29,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
-from mmdet.models.layers.transformer import MLP
+from mmdet.models.layers.transformer import MLP, inverse_sigmoid
 from mmdet.models.layers.transformer.utils import coordinate_to_encoding
 from mmdet.models.utils.gaussian_target import gaussian_radius, gen_gaussian_target
 from mmdet.utils import reduce_mean
@@ -144,7 +144,8 @@ class DenseProposalHead(BaseModule):
         """Dense predictions, each (B, N, ...) with N = h * w cells (row-major), in
         the format of :meth:`MonoGAEHead.forward` (``bbox_head`` finalises the depth:
         candidates and their ensemble), plus ``feat`` (B, N, C) the level's tokens and
-        ``grid`` = (h, w)."""
+        ``grid`` = (h, w), ``stride`` and ``raw`` (the branch outputs before the
+        activations, (B, N, ...) each)."""
         fmap = self.level_feature(memory, spatial_shapes, level_start_index)
         bsz, _, h, w = fmap.shape
         out = self.out_conv(self.tower(fmap)).flatten(2).transpose(1, 2)  # (B, N, O)
@@ -159,6 +160,12 @@ class DenseProposalHead(BaseModule):
         wh = out.new_tensor([[float(m['img_shape'][1]), float(m['img_shape'][0])]
                              for m in batch_img_metas])  # (B, 2)
         center = (cell[None] + off * out.new_tensor([sx, sy])) / wh[:, None]
+        # the raw outputs, as the decoder head's residuals start from them
+        # (MonoGAEHead.refine_proposals; select_queries)
+        raw = dict(cls=cls, lrtb_logit=lrtb, depth_logit=depth[..., 0],
+                   depth_log_var=depth[..., 1], ground_log_var=depth[..., 2],
+                   dim_res=dims, angle_cls=angle[..., :self.num_angle_bins],
+                   angle_res=angle[..., self.num_angle_bins:])
         res = dict(cls=cls, center=center, lrtb=lrtb.sigmoid(), depth_logit=depth[..., 0],
                    depth_log_var=depth[..., 1], ground_log_var=depth[..., 2], dim_res=dims,
                    angle_cls=angle[..., :self.num_angle_bins],
@@ -167,6 +174,7 @@ class DenseProposalHead(BaseModule):
         res = {k: v[0] for k, v in bbox_head.finalize_depth(res, ground_map,
                                                             batch_img_metas).items()}
         res['feat'] = fmap.flatten(2).transpose(1, 2)
+        res['raw'] = raw
         res['grid'] = (h, w)
         res['stride'] = (sx, sy)
         return res
@@ -185,7 +193,10 @@ class DenseProposalHead(BaseModule):
                        ) -> Dict[str, Tensor]:
         """Top ``num_queries`` local maxima -> ``query``, ``query_pos`` (B, Q, C),
         ``reference_points`` (B, Q, 2) and ``reference_lrtb`` (B, Q, 4) (detached),
-        ``query_index`` (B, Q) cell indices."""
+        ``query_index`` (B, Q) cell indices and ``proposals``: the raw outputs of the
+        selected cells (detached; ``lrtb_logit`` = ``inverse_sigmoid`` of the clamped
+        ``reference_lrtb``, as the decoder refines it), the bases of
+        ``MonoGAEHead(refine_proposals=True)``."""
         scores = self.local_maxima(dense['cls'].detach(), dense['grid']).max(-1).values
         k = min(num_queries, scores.shape[1])
         idx = scores.topk(k, dim=1).indices  # (B, Q)
@@ -197,8 +208,12 @@ class DenseProposalHead(BaseModule):
         lrtb = take(dense['lrtb'].detach()).clamp(1e-4, 1 - 1e-4)
         query = self.query_proj(take(dense['feat']))
         pos = coordinate_to_encoding(ref, num_feats=self.embed_dims // 2)
+        proposals = {k: take(v.detach()) if v.dim() == 3 else v.detach().gather(1, idx)
+                     for k, v in dense.get('raw', {}).items()}
+        proposals['lrtb_logit'] = inverse_sigmoid(lrtb)
         return dict(query=query, query_pos=self.query_pos_head(pos),
-                    reference_points=ref, reference_lrtb=lrtb, query_index=idx)
+                    reference_points=ref, reference_lrtb=lrtb, query_index=idx,
+                    proposals=proposals)
 
     # ------------------------------------------------------------------ targets
     def targets(self, gts: List[Dict[str, Tensor]], dense: Dict[str, Tensor],
@@ -252,7 +267,7 @@ class DenseProposalHead(BaseModule):
         avg = float(reduce_mean(heat.new_tensor(float(num_obj))).clamp(min=1.0))
         pred = dense['cls'].sigmoid().clamp(1e-4, 1 - 1e-4)
         losses = dict(loss_heatmap=self.loss_heatmap(pred, heat, avg_factor=avg))
-        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride')}
+        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride', 'raw')}
         reg = bbox_head.loss_matched(outs, b_idx, c_idx, g_idx, gts, metas, with_cls=False)
         losses.update({k: v * self.reg_loss_weight * self.reg_loss_weights.get(k, 1.0)
                        for k, v in reg.items()})
@@ -261,7 +276,7 @@ class DenseProposalHead(BaseModule):
     def predictions(self, dense: Dict[str, Tensor]) -> Dict[str, Tensor]:
         """Dense outputs ready for :meth:`MonoGAEHead.predict_by_feat` (cells that are
         not local maxima get a score of 0)."""
-        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride')}
+        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride', 'raw')}
         scores = self.local_maxima(outs['cls'], dense['grid'])
         outs['cls'] = torch.logit(scores.clamp(1e-6, 1 - 1e-6))
         return outs

@@ -183,6 +183,10 @@ class MonoGAE(Base3DDetector):
         else:
             self.query_embedding = nn.Embedding(num_queries, self.embed_dims * 2)
             self.reference_points_fc = nn.Linear(self.embed_dims, 2)
+        if getattr(self.bbox_head, 'refine_proposals', False) and \
+                self.proposal_head is None:
+            raise ValueError('MonoGAE: bbox_head.refine_proposals=True needs a '
+                             'proposal_head (the dense predictions it refines)')
         self._last_ground_shape: Optional[Tuple[int, int]] = None
         self._channels_last = False
         self._inference_only = False
@@ -374,9 +378,12 @@ class MonoGAE(Base3DDetector):
             dense = self.proposal_head(memory, spatial_shapes, level_start_index, metas,
                                        self.bbox_head, ground_map=ground_map)
             sel = self.proposal_head.select_queries(dense, self.num_queries)
+            head_in = dict(dense_outs=dense)
+            if getattr(self.bbox_head, 'refine_proposals', False):
+                head_in['proposals'] = sel['proposals']
             return dict(query=sel['query'], query_pos=sel['query_pos'], memory=memory,
                         reference_points=sel['reference_points'],
-                        reference_lrtb=sel['reference_lrtb']), dict(dense_outs=dense)
+                        reference_lrtb=sel['reference_lrtb']), head_in
         bsz = memory.shape[0]
         query_pos, query = torch.split(self.query_embedding.weight, self.embed_dims, dim=1)
         query_pos = query_pos.unsqueeze(0).expand(bsz, -1, -1)
@@ -398,7 +405,8 @@ class MonoGAE(Base3DDetector):
             spatial_shapes=spatial_shapes,
             level_start_index=level_start_index, valid_ratios=valid_ratios,
             ground_embed=ground_embed, ground_pos=ground_pos, ground_mask=ground_mask,
-            reg_branches=self.bbox_head.reg_branches if self.with_box_refine else None)
+            reg_branches=self.bbox_head.reg_branches if self.with_box_refine else None,
+            lrtb_residual=bool(getattr(self.bbox_head, 'refine_proposals', False)))
         return dict(hidden_states=hidden_states, references=references)
 
     def forward_transformer(self, mlvl_feats: Tuple[Tensor, ...],

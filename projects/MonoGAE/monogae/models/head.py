@@ -97,6 +97,13 @@ class MonoGAEHead(BaseModule):
             ground-plane depth from the predicted plane map, falling back to
             ``'denorm'`` when the model has no plane map) or ``'denorm'``.
         ground_stride (int): stride of the plane map on the (padded) input.
+        refine_proposals (bool): with a ``DenseProposalHead`` (query selection), every
+            decoder layer predicts its class logits, 2D extents, depth (logit and
+            log-variances), size residual and heading bins as residuals on the dense
+            prediction of the query's selected cell (detached), as it already does for
+            the projected centre: the decoder starts from the dense head's boxes and
+            refines them instead of learning every attribute anew from the query
+            content.  The residual layers start at zero.
         loss_* (dict): loss configs.  train_cfg (dict): ``assigner``.
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
             ``depth_score`` (bool, default False): multiply each score by the depth
@@ -118,6 +125,7 @@ class MonoGAEHead(BaseModule):
                  depth_bias_init: float = 30.0,
                  depth_from_ground: Optional[str] = None,
                  ground_stride: int = 16,
+                 refine_proposals: bool = False,
                  loss_cls: dict = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0,
                                        alpha=0.25, loss_weight=2.0),
                  loss_bbox: dict = dict(type='mmdet.L1Loss', loss_weight=10.0),
@@ -142,6 +150,7 @@ class MonoGAEHead(BaseModule):
                              f'{depth_from_ground!r}')
         self.depth_from_ground = depth_from_ground
         self.ground_stride = ground_stride
+        self.refine_proposals = bool(refine_proposals)
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
         self.train_cfg.setdefault('assigner', _default_assigner())
@@ -186,29 +195,57 @@ class MonoGAEHead(BaseModule):
         bias_cls = bias_init_with_prob(0.01)
         depth_bias = float(depth_to_logit(torch.tensor(float(self.depth_bias_init))))
         for i in range(self.num_pred_layer):
-            nn.init.constant_(self.cls_branches[i].bias, bias_cls)
+            # residuals on the proposals start at zero (refine_proposals)
+            nn.init.constant_(self.cls_branches[i].bias,
+                              0.0 if self.refine_proposals else bias_cls)
             last = self.reg_branches[i].layers[-1]
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
-            nn.init.constant_(last.bias[2:], -2.0)
+            if not self.refine_proposals:
+                nn.init.constant_(last.bias[2:], -2.0)
             last = self.depth_branches[i].layers[-1]
             nn.init.normal_(last.weight, std=1e-3)
             nn.init.constant_(last.bias, 0.0)
-            nn.init.constant_(last.bias[:1], depth_bias)
+            if not self.refine_proposals:
+                nn.init.constant_(last.bias[:1], depth_bias)
             last = self.dim_branches[i].layers[-1]
             nn.init.normal_(last.weight, std=1e-3)
             nn.init.zeros_(last.bias)
+            if self.refine_proposals:
+                nn.init.normal_(self.cls_branches[i].weight, std=1e-3)
+                last = self.angle_branches[i].layers[-1]
+                nn.init.normal_(last.weight, std=1e-3)
+                nn.init.zeros_(last.bias)
 
     def init_weights(self) -> None:
         super().init_weights()
         self._reset_output_layers()
 
     # ------------------------------------------------------------------ forward
-    def forward_layer(self, idx: int, hidden: Tensor, reference: Tensor) -> Dict[str, Tensor]:
-        """Predictions of decoder layer ``idx``: hidden (B, Q, C), reference (B, Q, 2)."""
+    def forward_layer(self, idx: int, hidden: Tensor, reference: Tensor,
+                      proposals: Optional[Dict[str, Tensor]] = None) -> Dict[str, Tensor]:
+        """Predictions of decoder layer ``idx``: hidden (B, Q, C), reference (B, Q, 2);
+        ``proposals`` (``refine_proposals``): the selected cells' raw dense outputs
+        (B, Q, ...), see :meth:`DenseProposalHead.select_queries`."""
         reg = self.reg_branches[idx](hidden)
         depth_out = self.depth_branches[idx](hidden)
         angle = self.angle_branches[idx](hidden)
+        if proposals is not None:
+            base = proposals
+            reg = torch.cat([reg[..., :2], reg[..., 2:6] + base['lrtb_logit']], -1)
+            n = depth_out.shape[-1]
+            lv_ground = base['ground_log_var'] if n > 2 else base['depth_log_var']
+            depth_out = depth_out + torch.stack(
+                [base['depth_logit'], base['depth_log_var'], lv_ground][:n], -1)
+            angle = angle + torch.cat([base['angle_cls'], base['angle_res']], -1)
+            out = self._layer_outputs(idx, hidden, reference, reg, depth_out, angle)
+            out['cls'] = out['cls'] + base['cls']
+            out['dim_res'] = out['dim_res'] + base['dim_res']
+            return out
+        return self._layer_outputs(idx, hidden, reference, reg, depth_out, angle)
+
+    def _layer_outputs(self, idx: int, hidden: Tensor, reference: Tensor, reg: Tensor,
+                       depth_out: Tensor, angle: Tensor) -> Dict[str, Tensor]:
         return dict(
             cls=self.cls_branches[idx](hidden),
             center=(reg[..., :2] + inverse_sigmoid(reference)).sigmoid(),
@@ -275,8 +312,10 @@ class MonoGAEHead(BaseModule):
 
     def forward(self, hidden_states: Tensor, references: Tensor,
                 last_only: bool = False, ground_map: Optional[Tensor] = None,
-                batch_img_metas: Optional[List[dict]] = None) -> Dict[str, Tensor]:
-        """hidden_states (L, B, Q, C), references (L + 1, B, Q, 2) ->
+                batch_img_metas: Optional[List[dict]] = None,
+                proposals: Optional[Dict[str, Tensor]] = None) -> Dict[str, Tensor]:
+        """hidden_states (L, B, Q, C), references (L + 1, B, Q, 2), ``proposals`` (with
+        ``refine_proposals``: dict of (B, Q, ...) raw dense outputs) ->
         dict of (L', B, Q, ...) tensors, L' = 1 if ``last_only`` else L:
         ``cls`` (.., K), ``center`` (.., 2), ``lrtb`` (.., 4), ``depth`` (metres),
         ``depth_log_var``, ``dim_res`` (.., 3), ``angle_cls``/``angle_res`` (.., bins)."""
@@ -284,11 +323,15 @@ class MonoGAEHead(BaseModule):
         if num_layers != self.num_pred_layer:
             raise ValueError(f'MonoGAEHead: got {num_layers} decoder layers, built for '
                              f'{self.num_pred_layer}')
+        if self.refine_proposals and proposals is None:
+            raise ValueError('MonoGAEHead(refine_proposals=True) needs the proposals of '
+                             "a DenseProposalHead (the detector's proposal_head)")
         layers = [num_layers - 1] if last_only else range(num_layers)
         outs = []
         for i in layers:
             ref = references[i] if self.with_box_refine else references[0]
-            outs.append(self.forward_layer(i, hidden_states[i], ref))
+            outs.append(self.forward_layer(i, hidden_states[i], ref,
+                                           proposals if self.refine_proposals else None))
         res = {k: torch.stack([o[k] for o in outs]) for k in outs[0]}
         return self.finalize_depth(res, ground_map, batch_img_metas)
 
@@ -463,12 +506,14 @@ class MonoGAEHead(BaseModule):
 
     def loss(self, hidden_states: Tensor, references: Tensor,
              batch_data_samples: List, ground_map: Optional[Tensor] = None,
-             gts: Optional[List[Dict[str, Tensor]]] = None) -> Dict[str, Tensor]:
+             gts: Optional[List[Dict[str, Tensor]]] = None,
+             proposals: Optional[Dict[str, Tensor]] = None) -> Dict[str, Tensor]:
         """Losses of the last layer (``loss_*``) and auxiliary layers (``d{i}.loss_*``).
         ``gts``: the batch's targets from :meth:`_collect_gt` when the caller has them
         already (the detector encodes them once for this head and its proposal head)."""
         outs = self(hidden_states, references, ground_map=ground_map,
-                    batch_img_metas=[ds.metainfo for ds in batch_data_samples])
+                    batch_img_metas=[ds.metainfo for ds in batch_data_samples],
+                    proposals=proposals)
         return self.loss_by_feat(outs, batch_data_samples, gts=gts)
 
     def loss_by_feat(self, outs: Dict[str, Tensor], batch_data_samples: List,
@@ -486,11 +531,12 @@ class MonoGAEHead(BaseModule):
 
     # ------------------------------------------------------------------ predict
     def predict(self, hidden_states: Tensor, references: Tensor, batch_data_samples: List,
-                rescale: bool = True, ground_map: Optional[Tensor] = None
+                rescale: bool = True, ground_map: Optional[Tensor] = None,
+                proposals: Optional[Dict[str, Tensor]] = None
                 ) -> Tuple[List[InstanceData], List[InstanceData]]:
         metas = [ds.metainfo for ds in batch_data_samples]
         outs = self(hidden_states, references, last_only=True, ground_map=ground_map,
-                    batch_img_metas=metas)
+                    batch_img_metas=metas, proposals=proposals)
         return self.predict_by_feat({k: v[-1] for k, v in outs.items()}, metas,
                                     rescale=rescale)
 

@@ -287,7 +287,9 @@ class GroundGuidedDecoder(BaseModule):
     ``(du, dv, l, r, t, b)`` logits), layer i refines the centre to
     ``sigmoid(du, dv + inverse_sigmoid(ref))`` and the next layer's deformable
     cross-attention uses the box around it (:func:`references_to_boxes`); the
-    refined references are detached between layers (Deformable DETR).
+    refined references are detached between layers (Deformable DETR).  With
+    ``lrtb_residual`` (the head's ``refine_proposals``) the extent logits are residuals
+    on ``inverse_sigmoid(reference_lrtb)``.
 
     ``forward`` returns ``(hidden_states (num_layers, B, Q, C), references
     (num_layers + 1, B, Q, 2))``: ``references[i]`` is the centre reference that
@@ -312,7 +314,8 @@ class GroundGuidedDecoder(BaseModule):
                 ground_embed: Optional[Tensor] = None, ground_pos: Optional[Tensor] = None,
                 ground_mask: Optional[Tensor] = None,
                 reg_branches: Optional[nn.ModuleList] = None,
-                reference_lrtb: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+                reference_lrtb: Optional[Tensor] = None,
+                lrtb_residual: bool = False) -> Tuple[Tensor, Tensor]:
         if reference_points.shape[-1] != 2:
             raise ValueError('GroundGuidedDecoder: initial reference_points must be '
                              f'(B, Q, 2), got {tuple(reference_points.shape)}')
@@ -335,7 +338,12 @@ class GroundGuidedDecoder(BaseModule):
             if reg_branches is not None:
                 tmp = reg_branches[i](query)
                 ref_center = (tmp[..., :2] + inverse_sigmoid(ref_center)).sigmoid().detach()
-                ref_lrtb = tmp[..., 2:6].sigmoid().detach()
+                lrtb_logit = tmp[..., 2:6]
+                if lrtb_residual:
+                    # extents relative to the initial (selected) ones, as the head
+                    # predicts them with refine_proposals
+                    lrtb_logit = lrtb_logit + inverse_sigmoid(reference_lrtb)
+                ref_lrtb = lrtb_logit.sigmoid().detach()
             hidden.append(query)
             refs.append(ref_center)
         return torch.stack(hidden), torch.stack(refs)
