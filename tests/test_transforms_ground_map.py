@@ -166,3 +166,24 @@ def test_pack_validates_and_accepts_ground_keys(results):
     bad['gt_ground_map'] = np.zeros((32, 58), np.float32)
     with pytest.raises(ValueError, match='gt_ground_map'):
         PackMonoGAEInputs()(bad)
+
+
+def test_refined_cells_only_masks_the_cells_that_keep_g(results):
+    full = GenerateGroundPlaneMap(mode='refined')(copy.deepcopy(results))
+    out = GenerateGroundPlaneMap(mode='refined', refined_cells_only=True)(
+        copy.deepcopy(results))
+    np.testing.assert_array_equal(out['gt_ground_map'], full['gt_ground_map'])
+    mask = out['gt_ground_mask']
+    g = np.asarray(results['denorm'], np.float64)
+    g = g / np.linalg.norm(g[:3])
+    keeps_g = np.all(np.isclose(full['gt_ground_map'], g, atol=1e-6), -1)
+    # masked out exactly where the map keeps the global plane
+    np.testing.assert_array_equal(mask, ~keeps_g)
+    assert mask.sum() == out['ground_map_stats']['refined_cells'] > 0
+    assert 0 < mask.mean() < 1
+    # a frame without boxes has no supervised cell
+    r = copy.deepcopy(results)
+    del r['gt_bboxes_3d']
+    assert not GenerateGroundPlaneMap(refined_cells_only=True)(r)['gt_ground_mask'].any()
+    with pytest.raises(ValueError, match='refined_cells_only'):
+        GenerateGroundPlaneMap(mode='equation', refined_cells_only=True)

@@ -259,7 +259,8 @@ def rasterize_triangles(uv_tri: np.ndarray, img_hw: Sequence[int], stride: int =
 def refined_ground_map(cam2img, plane, bottom_centers, img_hw: Sequence[int], stride: int = 16,
                        max_normal_angle: float = 15.0, collinear_tol: float = 0.01,
                        min_depth: float = 0.1, bounds_margin: float = 1.0,
-                       rasterizer: str = 'exact') -> Tuple[np.ndarray, np.ndarray, Dict]:
+                       rasterizer: str = 'exact', mask_global: bool = False
+                       ) -> Tuple[np.ndarray, np.ndarray, Dict]:
     """Refined ground-plane equation map (see the module docstring).
 
     Args:
@@ -272,10 +273,13 @@ def refined_ground_map(cam2img, plane, bottom_centers, img_hw: Sequence[int], st
             :func:`ground_triangles`.
         rasterizer: ``'exact'`` (cell centre in triangle) or ``'opencv'``
             (conservative ``cv2.fillConvexPoly``), see the module docstring.
+        mask_global: the mask marks only the refined cells (inside an accepted
+            triangle); the cells that keep G are masked out.
 
     Returns:
         (map, mask, stats): (Hg, Wg, 4) float32 planes (unit normal, oriented like
-        G), (Hg, Wg) bool all True (every cell has a plane target), and the stats dict
+        G), (Hg, Wg) bool: all True (every cell has a plane target), or with
+        ``mask_global`` True in the refined cells only, and the stats dict
         of :func:`ground_triangles` with ``refined_cells`` filled in.  Frames with
         fewer than three usable points (or no valid triangle) give the equation map.
     """
@@ -304,4 +308,5 @@ def refined_ground_map(cam2img, plane, bottom_centers, img_hw: Sequence[int], st
         labels = np.where(simplex >= 0, simplex + 1, 0)
         labels = np.where(tris['accepted'][np.maximum(simplex, 0)] & (simplex >= 0), labels, 0)
     stats['refined_cells'] = int((labels > 0).sum())
-    return table[labels], np.ones((hg, wg), dtype=bool), stats
+    mask = labels > 0 if mask_global else np.ones((hg, wg), dtype=bool)
+    return table[labels], mask, stats

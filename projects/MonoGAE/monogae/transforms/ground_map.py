@@ -28,7 +28,8 @@ class GenerateGroundPlaneMap(BaseTransform):
 
     * ``gt_ground_map``: float32 (Hg, Wg, 4) for ``'equation'``/``'refined'`` (unit
       normal, ``b < 0``), (Hg, Wg, 1) camera-frame depth (m) for ``'depth'``.
-    * ``gt_ground_mask``: bool (Hg, Wg); all True for the equation modes, False where
+    * ``gt_ground_mask``: bool (Hg, Wg); all True for the equation modes (with
+      ``refined_cells_only``: True only inside the objects' triangles), False where
       the ray misses the ground or is beyond ``max_depth`` for ``'depth'``.
     * ``ground_map_stats``: dict of counts of the refined mode (dropped points and
       rejected triangles, see :func:`monogae.ground.ground_triangles`); running totals
@@ -45,6 +46,13 @@ class GenerateGroundPlaneMap(BaseTransform):
         rasterizer: refined mode: ``'exact'`` (a cell takes a triangle's plane iff its
             centre lies in it; flip-symmetric) or ``'opencv'`` (conservative
             ``cv2.fillConvexPoly``), see :mod:`monogae.ground.ground_map`.
+        refined_cells_only: refined mode: supervise only the cells inside the
+            objects' triangles (the local ground measured by the annotations); the
+            cells that keep the global plane G are masked out of the loss.  With the
+            full map the L1 optimum of a fixed camera's cell is the median over frames,
+            which is G in most cells (the triangles cover a cell in a minority of
+            frames), so the predicted map stays at the calibrated plane; masked, it is
+            the median of the measured local planes (docs/learning.md).
     """
 
     MODES = ('refined', 'equation', 'depth')
@@ -52,7 +60,7 @@ class GenerateGroundPlaneMap(BaseTransform):
     def __init__(self, mode: str = 'refined', stride: int = 16, max_depth: float = 200.0,
                  depth_fill: float = 0.0, max_normal_angle: float = 15.0,
                  collinear_tol: float = 0.01, min_depth: float = 0.1,
-                 rasterizer: str = 'exact') -> None:
+                 rasterizer: str = 'exact', refined_cells_only: bool = False) -> None:
         if mode not in self.MODES:
             raise ValueError(f'mode: must be one of {self.MODES}, got {mode!r}')
         if int(stride) != stride or stride <= 0:
@@ -69,6 +77,9 @@ class GenerateGroundPlaneMap(BaseTransform):
         self.collinear_tol = float(collinear_tol)
         self.min_depth = float(min_depth)
         self.rasterizer = rasterizer
+        self.refined_cells_only = bool(refined_cells_only)
+        if self.refined_cells_only and mode != 'refined':
+            raise ValueError(f"refined_cells_only needs mode='refined', got {mode!r}")
         self.totals = Counter()
 
     def _bottom_centers(self, results: dict) -> np.ndarray:
@@ -97,7 +108,8 @@ class GenerateGroundPlaneMap(BaseTransform):
             gmap, mask, stats = refined_ground_map(
                 cam, plane, self._bottom_centers(results), hw, self.stride,
                 max_normal_angle=self.max_normal_angle, collinear_tol=self.collinear_tol,
-                min_depth=self.min_depth, rasterizer=self.rasterizer)
+                min_depth=self.min_depth, rasterizer=self.rasterizer,
+                mask_global=self.refined_cells_only)
             self.totals['frames'] += 1
             for key in _COUNT_KEYS + ('num_points', 'triangles', 'accepted_triangles'):
                 self.totals[key] += stats[key]
@@ -116,4 +128,5 @@ class GenerateGroundPlaneMap(BaseTransform):
         return (f'{self.__class__.__name__}(mode={self.mode!r}, stride={self.stride}, '
                 f'max_depth={self.max_depth}, depth_fill={self.depth_fill}, '
                 f'max_normal_angle={self.max_normal_angle}, collinear_tol={self.collinear_tol}, '
-                f'min_depth={self.min_depth}, rasterizer={self.rasterizer!r})')
+                f'min_depth={self.min_depth}, rasterizer={self.rasterizer!r}, '
+                f'refined_cells_only={self.refined_cells_only})')
