@@ -341,3 +341,30 @@ def test_refine_proposals_without_a_proposal_head_is_an_error():
     cfg.proposal_head = None
     with pytest.raises(ValueError, match='refine_proposals'):
         MODELS.build(cfg)
+
+
+def test_fine_grid_dense_head_predicts_at_stride_4_and_trains():
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
+                                   'r18_synthetic_fine4.py')).model
+    cfg = copy.deepcopy(cfg)
+    cfg.num_queries = 20
+    torch.manual_seed(0)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    model.train()
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    head_in, _ = model._run(data['inputs'], data['data_samples'])
+    dense = head_in['dense_outs']
+    assert dense['grid'] == (HW[0] // 4, HW[1] // 4) and dense['stride'] == (4.0, 4.0)
+    assert len(model.extract_feat(data['inputs'])) == model.num_feature_levels
+    losses = model.loss(data['inputs'], data['data_samples'])
+    total = sum(v for k, v in losses.items() if 'loss' in k)
+    total.backward()
+    assert torch.isfinite(total)
+    for p in model.proposal_head.fine_proj.parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match='fine_feature_index'):
+        bad = copy.deepcopy(cfg)
+        bad.proposal_head.fine_channels = None
+        MODELS.build(bad)

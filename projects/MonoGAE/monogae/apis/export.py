@@ -53,9 +53,9 @@ class InferenceGraph(nn.Module):
 
     def forward(self, imgs: Tensor) -> Tuple[Tensor, ...]:
         m = self.model
-        feats = m.extract_feat(imgs)
+        feats, fine = m.extract_feats(imgs)
         head_in, ground_out = m.forward_transformer(feats, self.data_samples,
-                                                    tuple(imgs.shape[-2:]))
+                                                    tuple(imgs.shape[-2:]), fine_feat=fine)
         # the decoder's outputs are exported (a proposal head's dense outputs only
         # select the queries)
         head_in.pop('dense_outs', None)

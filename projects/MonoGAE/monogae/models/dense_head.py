@@ -65,6 +65,12 @@ class DenseProposalHead(BaseModule):
         reg_loss_weights (dict, optional): extra per-loss factors on top, e.g.
             ``dict(loss_center=4.0)`` (names as the decoder head's losses).
         nms_kernel (int): max-pool kernel of the local-maximum selection.
+        fine_channels (int, optional): channels of a finer backbone feature (the
+            detector's ``fine_feature_index``, e.g. the stride-4 stage): the conv
+            tower's output is upsampled (bilinear) to its size and added to a 1x1
+            projection of it (+ ReLU), and the dense predictions (and the selected queries' content) are made
+            on that finer grid (CenterNet / MonoDLE predict at stride 4).  None: the
+            level's own grid.
     """
 
     def __init__(self,
@@ -81,6 +87,7 @@ class DenseProposalHead(BaseModule):
                  reg_loss_weight: float = 1.0,
                  reg_loss_weights: Optional[dict] = None,
                  nms_kernel: int = 3,
+                 fine_channels: Optional[int] = None,
                  init_cfg=None) -> None:
         super().__init__(init_cfg=init_cfg)
         self.num_classes = num_classes
@@ -97,6 +104,10 @@ class DenseProposalHead(BaseModule):
             raise ValueError(f'nms_kernel must be odd, got {nms_kernel}')
         self.nms_kernel = nms_kernel
         c = embed_dims
+        self.fine_channels = fine_channels
+        if fine_channels is not None:
+            self.fine_proj = nn.Sequential(nn.Conv2d(int(fine_channels), c, 1),
+                                           nn.GroupNorm(min(32, c), c))
         tower = []
         for _ in range(num_convs):
             tower += [nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True)]
@@ -139,16 +150,27 @@ class DenseProposalHead(BaseModule):
         return fmap
 
     def forward(self, memory: Tensor, spatial_shapes: Tensor, level_start_index: Tensor,
-                batch_img_metas: List[dict], bbox_head, ground_map: Optional[Tensor] = None
-                ) -> Dict[str, Tensor]:
+                batch_img_metas: List[dict], bbox_head, ground_map: Optional[Tensor] = None,
+                fine_feat: Optional[Tensor] = None) -> Dict[str, Tensor]:
         """Dense predictions, each (B, N, ...) with N = h * w cells (row-major), in
         the format of :meth:`MonoGAEHead.forward` (``bbox_head`` finalises the depth:
         candidates and their ensemble), plus ``feat`` (B, N, C) the level's tokens and
         ``grid`` = (h, w), ``stride`` and ``raw`` (the branch outputs before the
         activations, (B, N, ...) each)."""
         fmap = self.level_feature(memory, spatial_shapes, level_start_index)
+        if self.fine_channels is not None:
+            if fine_feat is None:
+                raise ValueError('DenseProposalHead(fine_channels=...) needs the fine '
+                                 "feature (the detector's fine_feature_index)")
+            # the queries' content comes from the fused fine map too
+            fmap = F.relu(F.interpolate(self.tower(fmap), size=fine_feat.shape[-2:],
+                                        mode='bilinear', align_corners=False) +
+                          self.fine_proj(fine_feat))
+            pred_in = fmap
+        else:
+            pred_in = self.tower(fmap)
         bsz, _, h, w = fmap.shape
-        out = self.out_conv(self.tower(fmap)).flatten(2).transpose(1, 2)  # (B, N, O)
+        out = self.out_conv(pred_in).flatten(2).transpose(1, 2)  # (B, N, O)
         cls, off, lrtb, depth, dims, angle = torch.split(out, self.splits, dim=-1)
         in_h, in_w = batch_img_metas[0].get('batch_input_shape',
                                             batch_img_metas[0]['img_shape'][:2])

@@ -96,6 +96,10 @@ class MonoGAE(Base3DDetector):
         proposal_head (dict, optional): ``DenseProposalHead``: dense supervision of
             the encoder's tokens and top-k query selection (two-stage); None keeps
             the learnable queries of the paper.
+        fine_feature_index (int, optional): index of a backbone output (e.g. 0, the
+            stride-4 stage, with ``out_indices`` starting at 0) that bypasses the neck
+            and goes to the proposal head (its ``fine_channels``: dense predictions
+            on a finer grid).  The neck gets the other outputs.
         cnn_autocast (str, optional): ``'bf16'`` runs backbone and neck under bf16
             autocast on CPU (training and inference; their outputs are cast back to
             float32, the transformer, heads and losses stay in float32); None: fp32.
@@ -119,6 +123,7 @@ class MonoGAE(Base3DDetector):
                  ground_level: int = 1,
                  with_box_refine: bool = True,
                  proposal_head: Optional[dict] = None,
+                 fine_feature_index: Optional[int] = None,
                  ground_prior: Optional[str] = None,
                  cnn_autocast: Optional[str] = None,
                  train_cfg: Optional[dict] = None,
@@ -183,6 +188,12 @@ class MonoGAE(Base3DDetector):
         else:
             self.query_embedding = nn.Embedding(num_queries, self.embed_dims * 2)
             self.reference_points_fc = nn.Linear(self.embed_dims, 2)
+        self.fine_feature_index = fine_feature_index
+        if fine_feature_index is not None and (
+                self.proposal_head is None or
+                getattr(self.proposal_head, 'fine_channels', None) is None):
+            raise ValueError('MonoGAE: fine_feature_index needs a proposal_head with '
+                             'fine_channels (the head that uses the fine feature)')
         if getattr(self.bbox_head, 'refine_proposals', False) and \
                 self.proposal_head is None:
             raise ValueError('MonoGAE: bbox_head.refine_proposals=True needs a '
@@ -211,6 +222,20 @@ class MonoGAE(Base3DDetector):
     # -------------------------------------------------------------- features
     def extract_feat(self, batch_inputs: Union[dict, Tensor]) -> Tuple[Tensor, ...]:
         """``{'imgs': (B, 3, H, W)}`` (or the tensor) -> neck levels (B, C, H_l, W_l)."""
+        return self.extract_feats(batch_inputs)[0]
+
+    def _backbone_neck(self, imgs: Tensor) -> Tuple[List[Tensor], Optional[Tensor]]:
+        outs = self.backbone(imgs)
+        fine = None
+        if self.fine_feature_index is not None:
+            outs = list(outs)
+            fine = outs.pop(self.fine_feature_index)
+        return list(self.neck(tuple(outs))), fine
+
+    def extract_feats(self, batch_inputs: Union[dict, Tensor]
+                      ) -> Tuple[Tuple[Tensor, ...], Optional[Tensor]]:
+        """-> (neck levels, the backbone's fine feature (``fine_feature_index``) or
+        None)."""
         imgs = batch_inputs['imgs'] if isinstance(batch_inputs, dict) else batch_inputs
         if imgs is None or imgs.dim() != 4:
             raise ValueError('MonoGAE expects inputs["imgs"] of shape (B, 3, H, W)')
@@ -219,15 +244,18 @@ class MonoGAE(Base3DDetector):
         with torch.autocast('cpu', dtype=torch.bfloat16, enabled=amp):
             if self._channels_last:
                 imgs = imgs.contiguous(memory_format=torch.channels_last)
-                feats = [f.contiguous() for f in self.neck(self.backbone(imgs))]
+                feats, fine = self._backbone_neck(imgs)
+                feats = [f.contiguous() for f in feats]
+                fine = fine.contiguous() if fine is not None else None
             else:
-                feats = self.neck(self.backbone(imgs))
+                feats, fine = self._backbone_neck(imgs)
         if amp:
             feats = [f.float() for f in feats]
+            fine = fine.float() if fine is not None else None
         if len(feats) < self.num_feature_levels:
             raise ValueError(f'neck gave {len(feats)} levels, num_feature_levels='
                              f'{self.num_feature_levels}')
-        return tuple(feats)
+        return tuple(feats), fine
 
     def optimize_for_inference(self, fuse_conv_bn: bool = True,
                                channels_last: bool = True) -> 'MonoGAE':
@@ -368,7 +396,8 @@ class MonoGAE(Base3DDetector):
     def pre_decoder(self, memory: Tensor, spatial_shapes: Optional[Tensor] = None,
                     level_start_index: Optional[Tensor] = None,
                     batch_data_samples: Optional[List] = None,
-                    ground_map: Optional[Tensor] = None) -> Tuple[Dict, Dict]:
+                    ground_map: Optional[Tensor] = None,
+                    fine_feat: Optional[Tensor] = None) -> Tuple[Dict, Dict]:
         """Queries ``query_pos, query`` (B, Q, C) and reference centres (B, Q, 2):
         learnable (the paper), or with a ``proposal_head`` selected from the dense
         predictions on the encoder tokens (returned as ``dense_outs`` for its loss
@@ -376,7 +405,8 @@ class MonoGAE(Base3DDetector):
         if self.proposal_head is not None:
             metas = [ds.metainfo for ds in batch_data_samples]
             dense = self.proposal_head(memory, spatial_shapes, level_start_index, metas,
-                                       self.bbox_head, ground_map=ground_map)
+                                       self.bbox_head, ground_map=ground_map,
+                                       fine_feat=fine_feat)
             sel = self.proposal_head.select_queries(dense, self.num_queries)
             head_in = dict(dense_outs=dense)
             if getattr(self.bbox_head, 'refine_proposals', False):
@@ -411,7 +441,8 @@ class MonoGAE(Base3DDetector):
 
     def forward_transformer(self, mlvl_feats: Tuple[Tensor, ...],
                             batch_data_samples: Optional[List] = None,
-                            input_shape: Optional[Tuple[int, int]] = None
+                            input_shape: Optional[Tuple[int, int]] = None,
+                            fine_feat: Optional[Tensor] = None
                             ) -> Tuple[Dict, Dict]:
         """pre_transformer -> forward_ground -> forward_encoder -> pre_decoder ->
         forward_decoder.  Returns ``(head_inputs, ground_outputs)``."""
@@ -425,7 +456,7 @@ class MonoGAE(Base3DDetector):
             enc_out.update(spatial_shapes=enc_in['spatial_shapes'],
                            level_start_index=enc_in['level_start_index'],
                            batch_data_samples=batch_data_samples,
-                           ground_map=ground_out.get('ground_map'))
+                           ground_map=ground_out.get('ground_map'), fine_feat=fine_feat)
         tmp_dec_in, head_in = self.pre_decoder(**enc_out)
         dec_in.update(tmp_dec_in)
         dec_in.update(ground_embed=ground_out['ground_embed'],
@@ -438,8 +469,9 @@ class MonoGAE(Base3DDetector):
 
     def _run(self, batch_inputs, batch_data_samples):
         imgs = batch_inputs['imgs'] if isinstance(batch_inputs, dict) else batch_inputs
-        feats = self.extract_feat(batch_inputs)
-        return self.forward_transformer(feats, batch_data_samples, tuple(imgs.shape[-2:]))
+        feats, fine = self.extract_feats(batch_inputs)
+        return self.forward_transformer(feats, batch_data_samples, tuple(imgs.shape[-2:]),
+                                        fine_feat=fine)
 
     # ------------------------------------------------------------ entry points
     def loss(self, batch_inputs: Union[dict, Tensor],
