@@ -15,6 +15,10 @@ class_names = ['Car', 'Pedestrian', 'Cyclist']
 model = dict(
     bbox_head=dict(num_classes=len(class_names), class_names=class_names,
                    depth_bias_init=40.0,
+                   # every decoder layer refines the dense head's prediction of its
+                   # selected cell (residuals on all attributes; docs/learning.md, row N:
+                   # Car AP3D 4.40 -> 8.98, AP2D 49.3 -> 62.4 after the same 1200 steps)
+                   refine_proposals=True,
                    # heading and 3D size weighted x4 (paper: 1): with features learned
                    # from scratch the 2D losses otherwise dominate the shared layers
                    # (docs/learning.md, row E)
