@@ -64,3 +64,36 @@ def test_bad_input_names_the_frame():
         ground_depth_oracle([f])
     with pytest.raises(ValueError, match='difficulty'):
         ground_depth_oracle([_flat_frame()], difficulty='medium')
+
+
+def test_camera_medians_and_model_maps(tmp_path):
+    """The per-camera medians are computed from the training frames, and a model's maps
+    are sampled in the network input's pixels (info pixels x scale_factor): the frames'
+    own refined maps given as 'model' maps at scale (1, 1) reproduce the 'refined (own)'
+    row; at scale (1, 1.5) they are sampled elsewhere."""
+    from test_visualization_ground_aligned import make_val_split
+
+    from monogae.evaluation.ground_oracle import _frame, _refined
+    val, _ = make_val_split(str(tmp_path), frames=12, seed=5)
+    frames = val['data_list']
+    maps = {}
+    for k, info in enumerate(frames):
+        cam, plane, hw, boxes = _frame(info, str(k))
+        own = _refined(cam, plane, hw, boxes, 16)
+        maps[info.get('sample_idx', k)] = (own, (1.0, 1.5), 16)
+    res = ground_depth_oracle(frames[6:], frames[:6], difficulty='all', noise_px=(0.0, ),
+                              model_maps={k: v for k, v in maps.items()})
+    rows = {r['source']: r for r in res['rows']}
+    for name in ('refined (camera mean)', 'refined (camera median)',
+                 'refined cells (camera median)'):
+        assert name in rows
+    assert rows['predicted map (model)']['depth_err_median'] != \
+        rows['refined (own)']['depth_err_median']  # sampled at 1.5 v: another plane
+    exact = {k: (m, (1.0, 1.0), 16) for k, (m, _, _) in maps.items()}
+    res = ground_depth_oracle(frames[6:], frames[:6], difficulty='all', noise_px=(0.0, ),
+                              model_maps=exact)
+    rows = {r['source']: r for r in res['rows']}
+    assert rows['predicted map (model)'] == dict(rows['refined (own)'],
+                                                 source='predicted map (model)')
+    with pytest.raises(KeyError, match='no predicted plane map'):
+        ground_depth_oracle(frames[6:], frames[:6], model_maps={})

@@ -17,7 +17,15 @@ Plane sources:
   frame's annotated bottom centres), sampled bilinearly at the centre;
 * ``refined (camera mean)``: the mean of the refined maps of the *training* frames
   of the same camera (same intrinsics and calibrated plane): what a plane map that
-  has memorised each fixed roadside camera's ground would predict for a new frame.
+  has memorised each fixed roadside camera's ground would predict for a new frame;
+* ``refined (camera median)``: their per-cell median, the optimum of the L1 loss on
+  the full refined map: where a cell lies in an object triangle in fewer than half of
+  the frames, it is G;
+* ``refined cells (camera median)``: the per-cell median over the frames in which
+  the cell *is* refined (G where it never is): the L1 optimum when only the refined
+  cells are supervised (``GenerateGroundPlaneMap(refined_cells_only=True)``);
+* ``predicted map (model)``: a model's predicted plane maps of the evaluated frames
+  (``model_maps``, e.g. from :func:`predicted_ground_maps`).
 
 Frames: camera frame (x right, y down, z forward), boxes ``(x, y, z, l, h, w, ry)``
 with ``(x, y, z)`` the bottom centre (mmdet3d's camera boxes); pixels of the info's
@@ -30,7 +38,8 @@ import numpy as np
 from ..ground import normalize_plane, refined_ground_map
 from .kitti_ap import KITTI_DIFFICULTIES
 
-__all__ = ['ground_depth_oracle', 'format_ground_oracle', 'camera_key']
+__all__ = ['ground_depth_oracle', 'format_ground_oracle', 'camera_key',
+           'predicted_ground_maps']
 
 _LEVELS = {lv.name: (lv.min_height, lv.max_occlusion, lv.max_truncation)
            for lv in KITTI_DIFFICULTIES}
@@ -59,9 +68,22 @@ def _frame(info: Mapping, where: str):
     return cam, plane, hw, boxes
 
 
-def _refined(cam, plane, hw, boxes, stride):
-    gmap, _, _ = refined_ground_map(cam, plane, boxes[:, :3], hw, stride=stride)
-    return gmap.astype(np.float64)
+def _refined(cam, plane, hw, boxes, stride, with_mask=False):
+    gmap, mask, _ = refined_ground_map(cam, plane, boxes[:, :3], hw, stride=stride,
+                                       mask_global=True)
+    return (gmap.astype(np.float64), mask) if with_mask else gmap.astype(np.float64)
+
+
+def _refined_cell_median(maps: np.ndarray, masks: np.ndarray, plane: np.ndarray
+                         ) -> np.ndarray:
+    """Per-cell median of ``maps`` (F, Hg, Wg, 4) over the frames where ``masks``
+    (F, Hg, Wg) is True; ``plane`` (4,) where no frame is."""
+    vals = np.where(masks[..., None], maps, np.nan)
+    out = np.broadcast_to(plane, maps.shape[1:]).copy()
+    any_ = masks.any(0)
+    if any_.any():
+        out[any_] = np.nanmedian(vals[:, any_], axis=0)
+    return out
 
 
 def _sample(gmap: np.ndarray, uv: np.ndarray, stride: int) -> np.ndarray:
@@ -110,7 +132,8 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
                         classes: Sequence[str] = ('Car', ), class_names: Sequence[str] = (
                             'Car', 'Pedestrian', 'Cyclist'),
                         difficulty: str = 'moderate', noise_px: Sequence[float] = (0.0, 1.0, 2.0),
-                        stride: int = 16, iou_thr: float = 0.5, seed: int = 0) -> Dict:
+                        stride: int = 16, iou_thr: float = 0.5, seed: int = 0,
+                        model_maps: Optional[Mapping] = None) -> Dict:
     """The oracle table (module docstring) over the info ``data_list`` entries ``infos``.
 
     Args:
@@ -125,6 +148,10 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
         noise_px: standard deviations (pixels, per axis) of the centre noise.
         stride: grid stride of the refined maps (the model's plane map: 16).
         iou_thr: 3D IoU of a box counted as localised.
+        model_maps: ``{sample_idx: (map (Hg, Wg, 4), (sx, sy), map_stride)}``: a model's
+            plane map of each evaluated frame on its network input, the input's scale
+            from the info image (``scale_factor``) and the map's stride in input pixels
+            (the ``predicted map (model)`` source; frames without a map are an error).
 
     Returns:
         dict with ``num_objects``, ``rows`` (list of dicts: source, noise_px,
@@ -135,16 +162,27 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
         raise ValueError(f"difficulty must be one of {sorted(_LEVELS)} or 'all', got "
                          f'{difficulty!r}')
     labels = {class_names.index(c) for c in classes}
-    means: Dict[tuple, np.ndarray] = {}
+    camera_maps: Dict[str, Dict[tuple, np.ndarray]] = {}
     if train_infos:
-        acc: Dict[tuple, List[np.ndarray]] = {}
+        acc: Dict[tuple, List] = {}
         for k, info in enumerate(train_infos):
             cam, plane, hw, boxes = _frame(info, f'train frame {info.get("sample_idx", k)}')
-            acc.setdefault(camera_key(info), []).append(_refined(cam, plane, hw, boxes, stride))
-        means = {k: np.mean(v, 0) for k, v in acc.items()}
+            acc.setdefault(camera_key(info), []).append(
+                _refined(cam, plane, hw, boxes, stride, with_mask=True) + (plane, ))
+        for key, frames in acc.items():
+            maps = np.stack([f[0] for f in frames])
+            masks = np.stack([f[1] for f in frames])
+            camera_maps.setdefault('refined (camera mean)', {})[key] = maps.mean(0)
+            camera_maps.setdefault('refined (camera median)', {})[key] = np.median(maps, 0)
+            camera_maps.setdefault('refined cells (camera median)', {})[key] = \
+                _refined_cell_median(maps, masks, frames[0][2])
 
-    gt, uv, planes = [], [], {'calibrated': [], 'refined (own)': [],
-                              'refined (camera mean)': []}
+    sources = ['calibrated', 'refined (own)', 'refined (camera mean)',
+               'refined (camera median)', 'refined cells (camera median)']
+    if model_maps is not None:
+        sources.append('predicted map (model)')
+    gt, uv, planes = [], [], {name: [] for name in sources}
+    map_scale = []  # per frame: (sx, sy, stride) of the model's map
     cams = []  # one per evaluated frame
     for k, info in enumerate(infos):
         where = f'frame {info.get("sample_idx", k)}'
@@ -171,7 +209,22 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
         cams.append(cam)
         planes['calibrated'].append(np.repeat(plane[None], len(sel), 0))
         planes['refined (own)'].append(own)
-        planes['refined (camera mean)'].append(means.get(camera_key(info)))
+        for name in sources[2:5]:
+            planes[name].append(camera_maps.get(name, {}).get(camera_key(info)))
+        if model_maps is not None:
+            sid = info.get('sample_idx', k)
+            if sid not in model_maps:
+                raise KeyError(f'{where}: no predicted plane map (model_maps has no '
+                               f'sample_idx {sid!r})')
+            gmap, scale, mstride = model_maps[sid]
+            gmap = np.asarray(gmap, np.float64)
+            if gmap.ndim != 3 or gmap.shape[-1] != 4 or not np.isfinite(gmap).all():
+                raise ValueError(f'{where}: predicted plane map must be finite (Hg, Wg, '
+                                 f'4), got shape {gmap.shape}')
+            planes['predicted map (model)'].append(gmap)
+            map_scale.append((float(scale[0]), float(scale[1]), float(mstride)))
+        else:
+            map_scale.append(None)
     res = dict(num_objects=int(sum(len(g) for g in gt)), classes=list(classes),
                difficulty=difficulty, iou_thr=iou_thr, stride=stride, rows=[], skipped={})
     if not gt:
@@ -181,12 +234,16 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
     for noise in noise_px:
         noisy = [c + rng.normal(0.0, noise, c.shape) if noise > 0 else c for c in uv]
         for source, per_frame in planes.items():
-            if source == 'refined (camera mean)' and any(p is None for p in per_frame):
+            if any(p is None for p in per_frame):  # no training frame of a camera
                 continue
             moved = []
             for f, (boxes, c) in enumerate(zip(gt, noisy)):
                 p = per_frame[f]
-                pl = p if p.ndim == 2 else _sample(p, c, stride)
+                if source == 'predicted map (model)':
+                    sx, sy, mstride = map_scale[f]
+                    pl = _sample(p, c * np.array([sx, sy]), mstride)
+                else:
+                    pl = p if p.ndim == 2 else _sample(p, c, stride)
                 moved.append(_move_to_plane(boxes, c, cams[f], pl))
             moved = np.concatenate(moved)
             ok = np.isfinite(moved).all(1)
@@ -206,12 +263,38 @@ def format_ground_oracle(res: Mapping) -> str:
     lines = [f"Ground-plane depth oracle: {res['num_objects']} {'/'.join(res['classes'])} "
              f"objects ({res['difficulty']}), true centre + Gaussian noise, true size and "
              f"heading; plane maps at stride {res['stride']}",
-             f"{'plane source':<24}{'noise px':>9}{'|dz| med m':>12}{'|dz| p90 m':>12}"
+             f"{'plane source':<30}{'noise px':>9}{'|dz| med m':>12}{'|dz| p90 m':>12}"
              f"{'IoU3D>=' + format(res['iou_thr'], '.2f'):>14}",
-             '-' * 71]
+             '-' * 77]
     for r in res['rows']:
         med = '-' if r['depth_err_median'] is None else f"{r['depth_err_median']:.2f}"
         p90 = '-' if r['depth_err_p90'] is None else f"{r['depth_err_p90']:.2f}"
-        lines.append(f"{r['source']:<24}{r['noise_px']:>9.1f}{med:>12}{p90:>12}"
+        lines.append(f"{r['source']:<30}{r['noise_px']:>9.1f}{med:>12}{p90:>12}"
                      f"{100 * r['frac_iou']:>13.1f}%")
     return '\n'.join(lines)
+
+
+def predicted_ground_maps(model, dataset, max_frames: Optional[int] = None) -> Dict:
+    """A model's predicted plane maps of a dataset's frames, for ``model_maps`` of
+    :func:`ground_depth_oracle`: ``{sample_idx: (map (Hg, Wg, 4) numpy, (sx, sy),
+    stride)}``.  ``dataset`` gives test-pipeline samples (image and metainfo);
+    ``model`` is a MonoGAE in eval mode with a plane-map ground module."""
+    import torch
+    from mmengine.dataset import pseudo_collate
+    out = {}
+    n = len(dataset) if max_frames is None else min(len(dataset), int(max_frames))
+    with torch.no_grad():
+        for i in range(n):
+            data = model.data_preprocessor(pseudo_collate([dataset[i]]), False)
+            sample = model.predict(data['inputs'], data['data_samples'])[0]
+            if 'pred_ground_map' not in sample or sample.pred_ground_map.shape[0] != 4:
+                raise ValueError('predicted_ground_maps: the model predicts no plane map '
+                                 '(ground_repr refined or equation)')
+            meta = sample.metainfo
+            gmap = sample.pred_ground_map.permute(1, 2, 0).cpu().numpy()
+            sf = np.asarray(meta.get('scale_factor', (1.0, 1.0)), np.float64).reshape(-1)
+            sf = np.repeat(sf, 2) if sf.size == 1 else sf[:2]
+            in_h, in_w = meta.get('batch_input_shape', meta['img_shape'][:2])
+            out[meta['sample_idx']] = (gmap, (float(sf[0]), float(sf[1])),
+                                       float(in_h) / gmap.shape[0])
+    return out
