@@ -220,10 +220,10 @@ def test_render_sample_ground_aligned_and_plain(tmp_path):
     boxes = np.array([[1.0, 6.5, 40.0, 4.4, 1.5, 1.8, 0.2]])
     pa = render_sample(str(tmp_path / 'a'), 'f', img, K, pred_boxes=boxes,
                        pred_scores=np.array([0.9]), pred_labels=np.array([0]), gt_boxes=boxes,
-                       plane=ROPE3D_DENORM)
+                       plane=ROPE3D_DENORM, draw_scale=1.0)
     pb = render_sample(str(tmp_path / 'b'), 'f', img, K, pred_boxes=boxes,
                        pred_scores=np.array([0.9]), pred_labels=np.array([0]), gt_boxes=boxes,
-                       plane=ROPE3D_DENORM, ground_aligned=False)
+                       plane=ROPE3D_DENORM, ground_aligned=False, draw_scale=1.0)
     import cv2
     a, b = cv2.imread(pa['boxes']), cv2.imread(pb['boxes'])
     assert (a != b).any(-1).sum() > 100
@@ -233,6 +233,16 @@ def test_render_sample_ground_aligned_and_plain(tmp_path):
         uv, _ = project(corners, K)
         ys, xs = np.nonzero((pic != img).any(-1))
         assert abs(xs.min() - uv[:, 0].min()) < 4 and abs(ys.max() - uv[:, 1].max()) < 4
+    # small images are drawn at twice their size (readable boxes and scores), the boxes
+    # where the scaled camera projects them
+    pc = render_sample(str(tmp_path / 'c'), 'f', img, K, pred_boxes=boxes,
+                       pred_scores=np.array([0.9]), pred_labels=np.array([0]),
+                       gt_boxes=boxes, plane=ROPE3D_DENORM)
+    c = cv2.imread(pc['boxes'])
+    assert c.shape == (540, 960, 3)
+    uv, _ = project(ground_aligned_corners(boxes, ROPE3D_DENORM)[0], K)
+    ys, xs = np.nonzero((c != 90).any(-1))
+    assert abs(xs.min() - 2 * uv[:, 0].min()) < 5 and abs(ys.max() - 2 * uv[:, 1].max()) < 5
 
 
 # ------------------------------------------------------------- the README picture

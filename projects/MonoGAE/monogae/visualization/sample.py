@@ -21,7 +21,7 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
                   pred_labels=None, gt_boxes=None, pred_ground_map=None,
                   gt_ground_map=None, gt_ground_mask=None, ground_attn=None,
                   attn_grid=None, score_thr=0.2, class_names=None, num_queries_shown=4,
-                  plane=None, ground_aligned=True):
+                  plane=None, ground_aligned=True, draw_scale=None):
     """Write the pictures of one frame under ``out_dir`` and return their paths.
 
     Args:
@@ -38,6 +38,9 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
         attn_grid: ``(Hg, Wg)`` of the attention maps.
         score_thr: predictions are drawn where ``pred_scores`` >= ``score_thr`` (the
             hook passes the class probability, ``monogae.models.head.threshold_scores``).
+        draw_scale: the boxes picture is drawn on the image resized by this factor
+            (and ``cam2img`` scaled with it); None: 2 for images narrower than 800 px
+            (the synthetic 480x270 frames), else 1.
     Returns:
         dict kind -> path of the PNGs written.
     """
@@ -57,10 +60,17 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
     if pred_boxes is not None and len(pred_boxes):
         keep = np.ones(len(pred_boxes), bool) if pred_scores is None \
             else pred_scores >= score_thr
-    canvas = img
+    if draw_scale is None:
+        draw_scale = 2.0 if img.shape[1] < 800 else 1.0
+    canvas, cam_draw = img, np.asarray(cam2img, np.float64)
+    if draw_scale != 1.0:
+        canvas = cv2.resize(img, None, fx=draw_scale, fy=draw_scale,
+                            interpolation=cv2.INTER_LINEAR)
+        cam_draw = cam_draw.copy()
+        cam_draw[:2] *= draw_scale
     if gt_boxes is not None and len(gt_boxes):
-        canvas = draw_boxes_3d(canvas, gt_boxes, cam2img, colors=(0, 255, 0), thickness=1,
-                               plane=plane)
+        canvas = draw_boxes_3d(canvas, gt_boxes, cam_draw, colors=(0, 255, 0),
+                               thickness=1, plane=plane)
     if keep is not None and keep.any():
         texts = None
         if pred_labels is not None:
@@ -69,7 +79,7 @@ def render_sample(out_dir, name, img, cam2img, pred_boxes=None, pred_scores=None
                      for l, s in zip(pred_labels[keep],
                                      pred_scores[keep] if pred_scores is not None
                                      else [0] * int(keep.sum()))]
-        canvas = draw_boxes_3d(canvas, pred_boxes[keep], cam2img,
+        canvas = draw_boxes_3d(canvas, pred_boxes[keep], cam_draw,
                                labels=pred_labels[keep] if pred_labels is not None else None,
                                colors=None if pred_labels is not None else (0, 0, 255),
                                texts=texts, plane=plane)
