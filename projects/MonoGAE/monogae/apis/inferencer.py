@@ -69,8 +69,12 @@ class MonoGAEInferencer:
         score_thr (float): predictions below are dropped.
         optimize (bool): apply ``model.optimize_for_inference()`` (conv-BN fusion,
             channels-last backbone; same results within float32 rounding, faster).
-        amp (bool): run the network under bf16 autocast (CPU) / fp16 (CUDA): faster
-            where the CPU has bf16 units, results differ within bf16 rounding.
+        amp (bool): CPU: the backbone and neck under bf16 autocast (the model's
+            ``cnn_autocast='bf16'``; the transformer and heads stay float32: bf16's
+            8-bit mantissa moves a normalised image coordinate by up to 1/256 of the
+            image, metres of ground-plane depth); CUDA: the network under fp16
+            autocast.  Faster where the CPU has bf16 units; results differ within
+            that rounding.
         frame (str): 'camera' (default) or 'ground': also return the boxes in the
             ground frame of ``denorm`` (``bboxes_3d_ground``, see :meth:`__call__`);
             'ground' needs ``denorm``.
@@ -182,11 +186,16 @@ class MonoGAEInferencer:
         for s in range(0, len(images), batch_size):
             batch = [self._prepare(img, s + i, names[s + i])
                      for i, img in enumerate(images[s:s + batch_size])]
-            if self.amp:
-                dev = 'cuda' if str(self.device).startswith('cuda') else 'cpu'
-                dtype = torch.float16 if dev == 'cuda' else torch.bfloat16
-                with torch.autocast(dev, dtype=dtype):
+            if self.amp and str(self.device).startswith('cuda'):
+                with torch.autocast('cuda', dtype=torch.float16):
                     samples = self.model.test_step(pseudo_collate(batch))
+            elif self.amp:
+                prev = getattr(self.model, 'cnn_autocast', None)
+                self.model.cnn_autocast = 'bf16'
+                try:
+                    samples = self.model.test_step(pseudo_collate(batch))
+                finally:
+                    self.model.cnn_autocast = prev
             else:
                 samples = self.model.test_step(pseudo_collate(batch))
             for sample in samples:

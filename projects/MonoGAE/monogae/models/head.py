@@ -340,7 +340,20 @@ class MonoGAEHead(BaseModule):
         """Raw branch outputs (L, B, Q, ...) with ``depth_logit`` / ``ground_log_var``
         -> ``depth`` in metres and, with ``depth_from_ground``, the depth candidates and
         their uncertainty-weighted ensemble (see :meth:`forward`).  Also used by
-        :class:`DenseProposalHead`, whose cells play the role of queries."""
+        :class:`DenseProposalHead`, whose cells play the role of queries.
+
+        Runs in float32 also under autocast: the depth activation and the ray-plane
+        intersection of the ground candidate lose metres in bf16 / fp16."""
+        dev = res['cls'].device.type
+        with torch.autocast(dev, enabled=False):
+            res = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v
+                   for k, v in res.items()}
+            if ground_map is not None:
+                ground_map = ground_map.float()
+            return self._finalize_depth(res, ground_map, batch_img_metas)
+
+    def _finalize_depth(self, res: Dict[str, Tensor], ground_map: Optional[Tensor],
+                        batch_img_metas: Optional[List[dict]]) -> Dict[str, Tensor]:
         res['depth'] = 1.0 / (res.pop('depth_logit').sigmoid() + 1e-6) - 1.0
         ground_log_var = res.pop('ground_log_var')
         if self.depth_from_ground is not None and batch_img_metas is not None:
