@@ -62,7 +62,8 @@ def parse_args(argv=None):
                    help='draw the yaw-only camera boxes, not boxes standing on the plane')
     p.add_argument('--max-frames', type=int, default=None, help='video: stop after N frames')
     p.add_argument('--amp', action='store_true',
-                   help='bf16 autocast on CPU (fp16 on CUDA): faster, bf16 rounding')
+                   help='bf16 autocast of backbone and neck on CPU (fp16 autocast on '
+                   'CUDA): faster, bf16 rounding')
     p.add_argument('--no-optimize', action='store_true',
                    help='keep the model as built (no conv-BN fusion / channels-last)')
     return p.parse_args(argv)
