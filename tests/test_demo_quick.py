@@ -29,6 +29,8 @@ def test_demo_quick_end_to_end(tmp_path):
     assert {'boxes.png', 'bev.png', 'ground.png', 'attention.png'} <= kinds, kinds
     assert 'AP3D|R40' in proc.stdout and 'summary' in proc.stdout
     assert 'results (synthetic val split)' in proc.stdout
+    # evaluated with the config the training run wrote (the model it trained)
+    assert f"tools/test.py {wd / 'train' / 'monogae_r18_synthetic.py'} " in proc.stdout
     assert summary['settings']['eval_split'] == 'val' and summary['settings']['epochs'] == 1
     assert summary['settings']['flip'] is True
     # the learning curve: no validation during the quick run, the final evaluation only

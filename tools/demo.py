@@ -299,7 +299,12 @@ def main(argv=None):
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
         ckpt = f.read().strip()
     metrics_json = osp.join(test_dir, 'metrics.json')
-    st.run('evaluate', [py, 'tools/test.py', args.config, ckpt, '--work-dir', test_dir,
+    # evaluate with the config the training run wrote (the model it trained, even if
+    # the config file changed while it ran)
+    run_cfg = osp.join(train_dir, osp.basename(args.config))
+    if not osp.isfile(run_cfg):
+        raise SystemExit(f'[demo] the training run wrote no config {run_cfg}')
+    st.run('evaluate', [py, 'tools/test.py', run_cfg, ckpt, '--work-dir', test_dir,
                         '--show-dir', vis_dir, '--metrics-json', metrics_json,
                         '--cfg-options'] + data_opts + args.cfg_options)
     with open(metrics_json) as f:
