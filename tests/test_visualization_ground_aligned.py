@@ -213,6 +213,22 @@ def test_hook_draws_ground_aligned_with_the_original_plane(tmp_path, monkeypatch
     # drawn and labelled with the class probability, not the lower 3D score
     assert float(calls[0]['pred_scores'][0]) == pytest.approx(0.9)
     assert osp.isfile(tmp_path / 'vis' / 'f0_boxes.png')
+    assert calls[0]['class_names'] == ['Car']
+
+    # class names from the test loop's dataset when the runner has no dataset_meta
+    # (mmengine's Runner in test mode)
+    class Loop:
+        class dataloader:
+            class dataset:
+                metainfo = dict(classes=['Car', 'Cyclist'])
+
+    class BareRunner:
+        log_dir = str(tmp_path)
+        test_loop = Loop()
+
+    h = hook_mod.MonoGAEVisualizationHook(draw=True, test_out_dir=str(tmp_path / 'vis2'))
+    h.after_test_iter(BareRunner(), 0, outputs=[sample])
+    assert calls[-1]['class_names'] == ['Car', 'Cyclist']
 
 
 def test_render_sample_ground_aligned_and_plain(tmp_path):

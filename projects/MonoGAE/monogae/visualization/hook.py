@@ -113,8 +113,7 @@ class MonoGAEVisualizationHook(Hook):
         if not self.draw or batch_idx % self.interval:
             return
         import mmcv
-        classes = (runner.dataset_meta or {}).get('classes') if hasattr(runner, 'dataset_meta') \
-            else None
+        classes = _class_names(runner, mode)
         for sample in outputs:
             if self._count >= self.max_frames:
                 return
@@ -168,3 +167,16 @@ class MonoGAEVisualizationHook(Hook):
 
     def after_test_iter(self, runner, batch_idx, data_batch=None, outputs=None):
         self._draw_batch(runner, batch_idx, outputs or [], 'test')
+
+
+def _class_names(runner, mode):
+    """Class names of the dataset being drawn: the runner's ``dataset_meta``, else the
+    metainfo of the ``mode`` loop's dataset; None when neither has them."""
+    meta = getattr(runner, 'dataset_meta', None) or {}
+    if meta.get('classes'):
+        return meta['classes']
+    try:
+        loop = runner.test_loop if mode == 'test' else runner.val_loop
+        return loop.dataloader.dataset.metainfo.get('classes')
+    except Exception:  # a loop without a dataset (tests, custom runners)
+        return None
