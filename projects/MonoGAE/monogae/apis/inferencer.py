@@ -121,6 +121,8 @@ class MonoGAEInferencer:
             self.model.optimize_for_inference()
         self.device = device
         self.amp = bool(amp)
+        if self.amp and not str(device).startswith('cuda'):
+            self.model.cnn_autocast = 'bf16'  # the CNN only (see ``amp``)
         self.cam2img = _as_cam2img(cam2img)
         self.denorm = _as_denorm(denorm)
         self.frame = frame
@@ -189,13 +191,6 @@ class MonoGAEInferencer:
             if self.amp and str(self.device).startswith('cuda'):
                 with torch.autocast('cuda', dtype=torch.float16):
                     samples = self.model.test_step(pseudo_collate(batch))
-            elif self.amp:
-                prev = getattr(self.model, 'cnn_autocast', None)
-                self.model.cnn_autocast = 'bf16'
-                try:
-                    samples = self.model.test_step(pseudo_collate(batch))
-                finally:
-                    self.model.cnn_autocast = prev
             else:
                 samples = self.model.test_step(pseudo_collate(batch))
             for sample in samples:

@@ -177,8 +177,9 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
             camera_maps.setdefault('refined cells (camera median)', {})[key] = \
                 _refined_cell_median(maps, masks, frames[0][2])
 
-    sources = ['calibrated', 'refined (own)', 'refined (camera mean)',
-               'refined (camera median)', 'refined cells (camera median)']
+    camera_sources = ('refined (camera mean)', 'refined (camera median)',
+                      'refined cells (camera median)')
+    sources = ['calibrated', 'refined (own)', *camera_sources]
     if model_maps is not None:
         sources.append('predicted map (model)')
     gt, uv, planes = [], [], {name: [] for name in sources}
@@ -209,7 +210,7 @@ def ground_depth_oracle(infos: Sequence[Mapping], train_infos: Optional[Sequence
         cams.append(cam)
         planes['calibrated'].append(np.repeat(plane[None], len(sel), 0))
         planes['refined (own)'].append(own)
-        for name in sources[2:5]:
+        for name in camera_sources:
             planes[name].append(camera_maps.get(name, {}).get(camera_key(info)))
         if model_maps is not None:
             sid = info.get('sample_idx', k)

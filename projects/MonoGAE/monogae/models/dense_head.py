@@ -41,6 +41,9 @@ from .coder import depth_to_logit
 
 __all__ = ['DenseProposalHead']
 
+# entries of the dense outputs that are not per-cell predictions
+_NOT_PREDICTIONS = ('feat', 'grid', 'stride', 'raw')
+
 
 @MODELS.register_module()
 class DenseProposalHead(BaseModule):
@@ -182,16 +185,13 @@ class DenseProposalHead(BaseModule):
         wh = out.new_tensor([[float(m['img_shape'][1]), float(m['img_shape'][0])]
                              for m in batch_img_metas])  # (B, 2)
         center = (cell[None] + off * out.new_tensor([sx, sy])) / wh[:, None]
-        # the raw outputs, as the decoder head's residuals start from them
-        # (MonoGAEHead.refine_proposals; select_queries)
-        raw = dict(cls=cls, lrtb_logit=lrtb, depth_logit=depth[..., 0],
-                   depth_log_var=depth[..., 1], ground_log_var=depth[..., 2],
-                   dim_res=dims, angle_cls=angle[..., :self.num_angle_bins],
-                   angle_res=angle[..., self.num_angle_bins:])
-        res = dict(cls=cls, center=center, lrtb=lrtb.sigmoid(), depth_logit=depth[..., 0],
-                   depth_log_var=depth[..., 1], ground_log_var=depth[..., 2], dim_res=dims,
+        # the raw outputs (the bases of MonoGAEHead.refine_proposals, see
+        # select_queries; the extents' base is taken from the clamped reference there)
+        raw = dict(cls=cls, depth_logit=depth[..., 0], depth_log_var=depth[..., 1],
+                   ground_log_var=depth[..., 2], dim_res=dims,
                    angle_cls=angle[..., :self.num_angle_bins],
                    angle_res=angle[..., self.num_angle_bins:])
+        res = dict(raw, center=center, lrtb=lrtb.sigmoid())
         res = {k: v[None] for k, v in res.items()}
         res = {k: v[0] for k, v in bbox_head.finalize_depth(res, ground_map,
                                                             batch_img_metas).items()}
@@ -289,7 +289,7 @@ class DenseProposalHead(BaseModule):
         avg = float(reduce_mean(heat.new_tensor(float(num_obj))).clamp(min=1.0))
         pred = dense['cls'].sigmoid().clamp(1e-4, 1 - 1e-4)
         losses = dict(loss_heatmap=self.loss_heatmap(pred, heat, avg_factor=avg))
-        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride', 'raw')}
+        outs = {k: v for k, v in dense.items() if k not in _NOT_PREDICTIONS}
         reg = bbox_head.loss_matched(outs, b_idx, c_idx, g_idx, gts, metas, with_cls=False)
         losses.update({k: v * self.reg_loss_weight * self.reg_loss_weights.get(k, 1.0)
                        for k, v in reg.items()})
@@ -298,7 +298,7 @@ class DenseProposalHead(BaseModule):
     def predictions(self, dense: Dict[str, Tensor]) -> Dict[str, Tensor]:
         """Dense outputs ready for :meth:`MonoGAEHead.predict_by_feat` (cells that are
         not local maxima get a score of 0)."""
-        outs = {k: v for k, v in dense.items() if k not in ('feat', 'grid', 'stride', 'raw')}
+        outs = {k: v for k, v in dense.items() if k not in _NOT_PREDICTIONS}
         scores = self.local_maxima(outs['cls'], dense['grid'])
         outs['cls'] = torch.logit(scores.clamp(1e-6, 1 - 1e-6))
         return outs

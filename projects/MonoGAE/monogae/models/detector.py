@@ -224,13 +224,6 @@ class MonoGAE(Base3DDetector):
         """``{'imgs': (B, 3, H, W)}`` (or the tensor) -> neck levels (B, C, H_l, W_l)."""
         return self.extract_feats(batch_inputs)[0]
 
-    def _backbone_neck(self, imgs: Tensor) -> Tuple[List[Tensor], Optional[Tensor]]:
-        outs = self.backbone(imgs)
-        fine = None
-        if self.fine_feature_index is not None:
-            outs = list(outs)
-            fine = outs.pop(self.fine_feature_index)
-        return list(self.neck(tuple(outs))), fine
 
     def extract_feats(self, batch_inputs: Union[dict, Tensor]
                       ) -> Tuple[Tuple[Tensor, ...], Optional[Tensor]]:
@@ -244,14 +237,13 @@ class MonoGAE(Base3DDetector):
         with torch.autocast('cpu', dtype=torch.bfloat16, enabled=amp):
             if self._channels_last:
                 imgs = imgs.contiguous(memory_format=torch.channels_last)
-                feats, fine = self._backbone_neck(imgs)
-                feats = [f.contiguous() for f in feats]
-                fine = fine.contiguous() if fine is not None else None
-            else:
-                feats, fine = self._backbone_neck(imgs)
-        if amp:
-            feats = [f.float() for f in feats]
-            fine = fine.float() if fine is not None else None
+            outs = list(self.backbone(imgs))
+            fine = outs.pop(self.fine_feature_index) \
+                if self.fine_feature_index is not None else None
+            feats = self.neck(tuple(outs))
+        # float32 NCHW again after bf16 / channels-last (no-ops otherwise)
+        feats = [f.float().contiguous() for f in feats]
+        fine = fine.float().contiguous() if fine is not None else None
         if len(feats) < self.num_feature_levels:
             raise ValueError(f'neck gave {len(feats)} levels, num_feature_levels='
                              f'{self.num_feature_levels}')

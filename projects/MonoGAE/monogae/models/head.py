@@ -227,34 +227,30 @@ class MonoGAEHead(BaseModule):
         """Predictions of decoder layer ``idx``: hidden (B, Q, C), reference (B, Q, 2);
         ``proposals`` (``refine_proposals``): the selected cells' raw dense outputs
         (B, Q, ...), see :meth:`DenseProposalHead.select_queries`."""
+        cls = self.cls_branches[idx](hidden)
         reg = self.reg_branches[idx](hidden)
         depth_out = self.depth_branches[idx](hidden)
+        dim_res = self.dim_branches[idx](hidden)
         angle = self.angle_branches[idx](hidden)
-        if proposals is not None:
+        if proposals is not None:  # residuals on the raw dense outputs
             base = proposals
+            cls = cls + base['cls']
             reg = torch.cat([reg[..., :2], reg[..., 2:6] + base['lrtb_logit']], -1)
             n = depth_out.shape[-1]
             lv_ground = base['ground_log_var'] if n > 2 else base['depth_log_var']
             depth_out = depth_out + torch.stack(
                 [base['depth_logit'], base['depth_log_var'], lv_ground][:n], -1)
+            dim_res = dim_res + base['dim_res']
             angle = angle + torch.cat([base['angle_cls'], base['angle_res']], -1)
-            out = self._layer_outputs(idx, hidden, reference, reg, depth_out, angle)
-            out['cls'] = out['cls'] + base['cls']
-            out['dim_res'] = out['dim_res'] + base['dim_res']
-            return out
-        return self._layer_outputs(idx, hidden, reference, reg, depth_out, angle)
-
-    def _layer_outputs(self, idx: int, hidden: Tensor, reference: Tensor, reg: Tensor,
-                       depth_out: Tensor, angle: Tensor) -> Dict[str, Tensor]:
         return dict(
-            cls=self.cls_branches[idx](hidden),
+            cls=cls,
             center=(reg[..., :2] + inverse_sigmoid(reference)).sigmoid(),
             lrtb=reg[..., 2:6].sigmoid(),
             depth_logit=depth_out[..., 0],
             depth_log_var=depth_out[..., 1],
             ground_log_var=depth_out[..., 2] if depth_out.shape[-1] > 2
             else depth_out[..., 1],
-            dim_res=self.dim_branches[idx](hidden),
+            dim_res=dim_res,
             angle_cls=angle[..., :self.num_angle_bins],
             angle_res=angle[..., self.num_angle_bins:])
 
