@@ -134,3 +134,30 @@ def test_data_from_reuses_matching_data_and_refuses_other_settings(tmp_path):
     (src / 'summary.json').write_text('{not json')
     with pytest.raises(SystemExit, match='not valid JSON'):
         demo.reuse_data(str(src), variant, 0)
+
+
+def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
+    """--train-seed: a second training run on the data of --seed (the spread of a row)."""
+    import pytest
+    demo = _demo_tool()
+    src = tmp_path / 'earlier'
+    (src / 'data').mkdir(parents=True)
+    for split in ('train', 'val'):
+        (src / 'data' / f'dair_v2x_i_infos_{split}.pkl').write_bytes(b'')
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def run(self, name, cmd, env=None):
+        calls.append((name, cmd))
+        raise Stop
+
+    monkeypatch.setattr(demo.Stages, 'run', run)
+    for extra, want in (([], '0'), (['--train-seed', '3'], '3')):
+        calls.clear()
+        with pytest.raises(Stop):
+            demo.main(['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)] + extra)
+        (name, cmd), = calls
+        assert name == 'train'
+        assert cmd[cmd.index('--seed') + 1] == want

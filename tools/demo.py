@@ -43,6 +43,10 @@ def parse_args(argv=None):
     p.add_argument('--val-frames', type=int, help='synthetic validation frames')
     p.add_argument('--epochs', type=int, help='training epochs')
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--train-seed', type=int, default=None,
+                   help='seed of the training run (default: --seed); the data stay those '
+                        'of --seed (a second training run on the same data, for the '
+                        'spread of an A/B row)')
     p.add_argument('--workers', type=int, default=2, help='converter / data-loader workers')
     p.add_argument('--config', default=CONFIG)
     p.add_argument('--eval-split', choices=['val', 'train'], default='val',
@@ -276,8 +280,10 @@ def main(argv=None):
     # the effective settings, used for the run and recorded in summary.json
     # (a validation interval beyond the last epoch: no validation during training)
     v['val_interval'] = args.val_interval or v['val_interval'] or e + 1
+    train_seed = args.seed if args.train_seed is None else args.train_seed
     settings = dict(v, eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
-                    seed=args.seed, config=args.config, cfg_options=args.cfg_options)
+                    seed=args.seed, train_seed=train_seed, config=args.config,
+                    cfg_options=args.cfg_options)
     from mmengine.config import Config
     cfg = Config.fromfile(args.config)
     opts = data_opts + [f'train_cfg.max_epochs={e}',
@@ -290,7 +296,7 @@ def main(argv=None):
     if args.lr is not None:
         opts.append(f'optim_wrapper.optimizer.lr={args.lr}')
     st.run('train', [py, 'tools/train.py', args.config, '--work-dir', train_dir,
-                     '--seed', str(args.seed), '--cfg-options'] + opts)
+                     '--seed', str(train_seed), '--cfg-options'] + opts)
     batch = cfg.train_dataloader.batch_size
     for o in args.cfg_options:  # a batch size given on the command line
         if o.startswith('train_dataloader.batch_size='):
