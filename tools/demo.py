@@ -319,7 +319,8 @@ def main(argv=None):
     curve_png = plot_learning_curve(
         curve, osp.join(wd, 'learning_curve.png'),
         title=f'synthetic {args.eval_split} split, {v["frames"]} training frames, '
-              f'seed {args.seed}')
+              f'seed {args.seed}' +
+              (f', training seed {train_seed}' if train_seed != args.seed else ''))
     pictures = sorted(glob.glob(osp.join(vis_dir, '**', '*.png'), recursive=True))
     summary = dict(variant='quick' if args.quick else 'default', settings=settings,
                    metrics=metrics, learning_curve=curve, stage_seconds=st.times,
