@@ -224,7 +224,6 @@ class MonoGAE(Base3DDetector):
         """``{'imgs': (B, 3, H, W)}`` (or the tensor) -> neck levels (B, C, H_l, W_l)."""
         return self.extract_feats(batch_inputs)[0]
 
-
     def extract_feats(self, batch_inputs: Union[dict, Tensor]
                       ) -> Tuple[Tuple[Tensor, ...], Optional[Tensor]]:
         """-> (neck levels, the backbone's fine feature (``fine_feature_index``) or

@@ -178,5 +178,5 @@ def _class_names(runner, mode):
     try:
         loop = runner.test_loop if mode == 'test' else runner.val_loop
         return loop.dataloader.dataset.metainfo.get('classes')
-    except Exception:  # a loop without a dataset (tests, custom runners)
+    except AttributeError:  # no such loop, or a loop without a dataset
         return None
