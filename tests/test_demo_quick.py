@@ -161,3 +161,45 @@ def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
         (name, cmd), = calls
         assert name == 'train'
         assert cmd[cmd.index('--seed') + 1] == want
+
+
+def test_procs_split_the_batch_and_launch_torchrun(tmp_path, monkeypatch):
+    """--procs N: torchrun with N processes, the config's batch split over them, the
+    threads too; --procs 1 runs tools/train.py itself; a batch that does not split
+    evenly is refused."""
+    import pytest
+    demo = _demo_tool()
+    src = tmp_path / 'earlier'
+    (src / 'data').mkdir(parents=True)
+    for split in ('train', 'val'):
+        (src / 'data' / f'dair_v2x_i_infos_{split}.pkl').write_bytes(b'')
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def run(self, name, cmd, env=None):
+        calls.append((name, cmd, env))
+        raise Stop
+
+    monkeypatch.setattr(demo.Stages, 'run', run)
+    monkeypatch.setenv('OMP_NUM_THREADS', '2')
+    base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
+    with pytest.raises(Stop):
+        demo.main(base + ['--procs', '2'])
+    (name, cmd, env), = calls
+    assert name == 'train'
+    assert cmd[1:3] == ['-m', 'torch.distributed.run'] and '--nproc_per_node=2' in cmd
+    assert cmd[cmd.index('tools/train.py') + 2:][:2] == ['--launcher', 'pytorch']
+    # the config's batch of 2: one frame per process, one thread each
+    assert cmd[-1] == 'train_dataloader.batch_size=1' or \
+        'train_dataloader.batch_size=1' in cmd
+    assert env['OMP_NUM_THREADS'] == '1'
+    calls.clear()
+    with pytest.raises(Stop):
+        demo.main(base + ['--procs', '1'])
+    (_, cmd, _), = calls
+    assert cmd[1] == 'tools/train.py' and '--launcher' not in cmd
+    assert not any(o.startswith('train_dataloader.batch_size=') for o in cmd)
+    with pytest.raises(SystemExit, match='split evenly'):
+        demo.main(base + ['--procs', '3'])

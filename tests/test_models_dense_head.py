@@ -368,3 +368,68 @@ def test_fine_grid_dense_head_predicts_at_stride_4_and_trains():
         bad = copy.deepcopy(cfg)
         bad.proposal_head.fine_channels = None
         MODELS.build(bad)
+
+
+def test_keypoint_targets_are_the_projected_corners_around_the_centre():
+    """keypoint_targets: the 8 corners of mmdet3d's camera box projected with cam2img,
+    minus the projected gravity centre, normalised by (W, H); corners behind the
+    camera get no target."""
+    from mmdet3d.structures import CameraInstance3DBoxes, points_cam2img
+    from monogae.models.head import keypoint_targets
+    cam = torch.tensor([[500.0, 0, 320, 0], [0, 500.0, 180, 0], [0, 0, 1, 0],
+                        [0, 0, 0, 1]])
+    # a box 20 m ahead, 1.5 m below the camera, turned 30 deg; one straddling z = 0
+    boxes = torch.tensor([[2.0, 6.0, 20.0, 4.0, 1.5, 1.8, 0.5],
+                          [0.0, 1.0, 0.5, 4.0, 1.5, 1.8, 0.0]])
+    grav = CameraInstance3DBoxes(boxes, origin=(0.5, 1.0, 0.5)).gravity_center
+    c2d = points_cam2img(grav, cam)
+    h, w = 360, 640
+    kpt, valid = keypoint_targets(boxes, c2d, cam, (h, w))
+    assert kpt.shape == (2, 16) and valid.shape == (2, 8)
+    corners = CameraInstance3DBoxes(boxes[:1], origin=(0.5, 1.0, 0.5)).corners[0]
+    uv = points_cam2img(corners, cam)
+    want = (uv - c2d[0]) / torch.tensor([w, h])
+    assert torch.allclose(kpt[0].reshape(8, 2), want, atol=1e-6)
+    assert valid[0].all()
+    # bottom corners (y = box bottom, larger y = lower) project below the top ones
+    bottom = corners[:, 1] > boxes[0, 1] - 0.75
+    assert (kpt[0].reshape(8, 2)[bottom, 1].min() > kpt[0].reshape(8, 2)[~bottom, 1].max())
+    assert not valid[1].all() and valid[1].any()
+    assert (kpt[1].reshape(8, 2)[~valid[1]] == 0).all()
+    e_kpt, e_valid = keypoint_targets(boxes[:0], c2d[:0], cam, (h, w))
+    assert e_kpt.shape == (0, 16) and e_valid.shape == (0, 8)
+
+
+def test_keypoints_are_predicted_refined_and_trained_by_both_heads():
+    """with_keypoints: the dense head and every decoder layer predict 16 keypoint
+    offsets (the decoder's as residuals on the dense ones with refine_proposals), and
+    both are trained (enc.loss_kpt, loss_kpt, d0.loss_kpt); the decoded boxes do not
+    change."""
+    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
+    cfg.num_queries = 20
+    cfg.bbox_head.depth_from_ground = 'pred'
+    cfg.bbox_head.refine_proposals = True
+    cfg.bbox_head.with_keypoints = True
+    cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
+    cfg.ground_prior = 'denorm'
+    torch.manual_seed(0)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    assert model.proposal_head.num_keypoints == 16
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    model.train()
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    for key in ('enc.loss_kpt', 'loss_kpt', 'd0.loss_kpt'):
+        assert key in losses and torch.isfinite(losses[key]) and losses[key] > 0, key
+    total = sum(v for k, v in losses.items() if 'loss' in k)
+    total.backward()
+    for name in ('bbox_head.kpt_branches.0.layers.1.weight',
+                 'bbox_head.kpt_branches.1.layers.1.weight'):
+        grad = dict(model.named_parameters())[name].grad
+        assert grad is not None and grad.abs().sum() > 0, name
+    # without keypoints: no such loss, no extra outputs
+    plain = _refine_model()
+    plain.train()
+    data = plain.data_preprocessor(copy.deepcopy(batch), True)
+    assert not any('kpt' in k for k in plain.loss(data['inputs'], data['data_samples']))

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+from mmengine.evaluator import BaseMetric
 from mmengine.hooks import Hook
 from mmengine.model import BaseModel
 from mmengine.runner import Runner
@@ -352,3 +353,53 @@ def test_sigkill_mid_epoch_and_resume_real_model(tmp_path, tiny_data):
     assert final['meta']['iter'] == 8 and final['meta']['epoch'] == 1
     for k, v in ref_final['state_dict'].items():
         assert torch.allclose(v.float(), final['state_dict'][k].float(), atol=1e-4), k
+
+
+class _CountMetric(BaseMetric):
+    def process(self, data_batch, data_samples):
+        self.results.append(len(data_samples))
+
+    def compute_metrics(self, results):
+        return dict(n=float(sum(results)))
+
+
+class _ValEpochs(Hook):
+    """Training epochs after which a validation ran."""
+
+    def __init__(self):
+        self.epochs = []
+
+    def after_val_epoch(self, runner, metrics=None):
+        self.epochs.append(runner.epoch)
+
+
+class _PredictModel(_DropoutModel):
+    def forward(self, inputs, labels=None, mode='tensor'):
+        out = super().forward(inputs, labels, mode)
+        return list(out) if mode == 'predict' else out
+
+
+@pytest.mark.parametrize('val_at_end, interval, want', [
+    (True, 2, [2, 3]), (False, 2, [2]), (True, 3, [3]), (False, 3, []), (False, 1, [1, 2])])
+def test_val_at_end_false_skips_only_the_validation_after_the_last_epoch(
+        tmp_path, val_at_end, interval, want):
+    """``val_at_end=False``: the validations of ``val_interval`` happen, the one after
+    the last epoch does not (mmengine's loop always runs it; the main job tests the last
+    checkpoint itself)."""
+    data = dict(dataset=_NoisyData(), batch_size=2, num_workers=0,
+                sampler=dict(type='DefaultSampler', shuffle=False),
+                collate_fn=dict(type='default_collate'))
+    torch.manual_seed(0)
+    runner = Runner(
+        model=_PredictModel(), work_dir=str(tmp_path), train_dataloader=data,
+        val_dataloader=data, val_evaluator=dict(type=_CountMetric), val_cfg=dict(),
+        optim_wrapper=dict(optimizer=dict(type='AdamW', lr=1e-2)),
+        train_cfg=dict(type='ReliableEpochBasedTrainLoop', max_epochs=3,
+                       val_interval=interval, val_at_end=val_at_end),
+        default_hooks=dict(checkpoint=dict(type='CheckpointHook', interval=10)),
+        default_scope='mmdet3d', log_level='WARNING')
+    seen = _ValEpochs()
+    runner.register_hook(seen)
+    runner.train()
+    assert runner.epoch == 3
+    assert seen.epochs == want

@@ -58,6 +58,11 @@ def parse_args(argv=None):
     p.add_argument('--data-from', default=None,
                    help='work dir of an earlier run of the same variant and seed: reuse its '
                         'synthetic data and info files (stages 1-2 skipped; A/B runs)')
+    p.add_argument('--procs', type=int, default=None,
+                   help='training processes (torchrun, gloo without CUDA; the batch is '
+                        'split over them, the threads too). Default: 2 on a CPU '
+                        'machine with 2 or more cores (one thread each: faster steps than '
+                        'one process with two threads), else 1')
     p.add_argument('--cfg-options', nargs='+', default=[],
                    help='extra config overrides (key=value) for training and evaluation')
     return p.parse_args(argv)
@@ -207,6 +212,40 @@ def schedule_options(schedulers, epochs):
     return opts
 
 
+def default_procs():
+    """Training processes of the main job: 2 on a CPU machine with >= 2 cores (PyTorch
+    spreads a small model's step badly over two threads; two one-thread processes each
+    take half the batch), 1 with CUDA or on a single core."""
+    import torch
+    if torch.cuda.is_available():
+        return 1
+    return 2 if (os.cpu_count() or 1) >= 2 else 1
+
+
+def free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def train_command(py, procs, args_after_script, threads=None):
+    """``(cmd, env)`` of the training stage: ``tools/train.py`` itself for one process,
+    else ``torchrun`` with ``procs`` processes on a free port and ``--launcher pytorch``,
+    each with ``threads // procs`` OpenMP threads (``threads``: ``OMP_NUM_THREADS`` or
+    the core count)."""
+    env = dict(os.environ)
+    if procs <= 1:
+        return [py, 'tools/train.py'] + args_after_script, env
+    if threads is None:
+        threads = int(os.environ.get('OMP_NUM_THREADS', 0) or os.cpu_count() or 1)
+    env['OMP_NUM_THREADS'] = str(max(1, threads // procs))
+    cmd = [py, '-m', 'torch.distributed.run', '--nnodes=1', f'--nproc_per_node={procs}',
+           '--master_addr=127.0.0.1', f'--master_port={free_port()}', 'tools/train.py']
+    cmd += args_after_script[:1] + ['--launcher', 'pytorch'] + args_after_script[1:]
+    return cmd, env
+
+
 class Stages:
     """Runs the stages, shows progress, records wall times."""
 
@@ -289,18 +328,29 @@ def main(argv=None):
     opts = data_opts + [f'train_cfg.max_epochs={e}',
                         f'train_cfg.val_interval={v["val_interval"]}',
                         f'train_dataloader.num_workers={args.workers}',
-                        f'default_hooks.checkpoint.interval={e}'
+                        f'default_hooks.checkpoint.interval={e}',
+                        # the last checkpoint is tested below (metrics + pictures): not
+                        # validated a first time inside training
+                        'train_cfg.val_at_end=False',
                         ] + schedule_options(cfg.param_scheduler, e) + args.cfg_options
     if args.no_flip:
         opts.append('train_dataloader.dataset.pipeline.3.flip_ratio=0.0')
     if args.lr is not None:
         opts.append(f'optim_wrapper.optimizer.lr={args.lr}')
-    st.run('train', [py, 'tools/train.py', args.config, '--work-dir', train_dir,
-                     '--seed', str(train_seed), '--cfg-options'] + opts)
     batch = cfg.train_dataloader.batch_size
     for o in args.cfg_options:  # a batch size given on the command line
         if o.startswith('train_dataloader.batch_size='):
             batch = int(o.split('=', 1)[1])
+    procs = args.procs if args.procs is not None else default_procs()
+    if procs < 1 or batch % procs:
+        raise SystemExit(f'[demo] --procs {procs}: the batch of {batch} must split evenly '
+                         'over the training processes')
+    if procs > 1:  # the batch of the config is the total: each process takes its share
+        opts.append(f'train_dataloader.batch_size={batch // procs}')
+    settings['procs'] = procs
+    cmd, env = train_command(py, procs, [args.config, '--work-dir', train_dir,
+                                         '--seed', str(train_seed), '--cfg-options'] + opts)
+    st.run('train', cmd, env=env)
     iters_per_epoch = -(-v['frames'] // batch)  # drop_last is off
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
         ckpt = f.read().strip()

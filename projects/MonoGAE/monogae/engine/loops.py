@@ -220,14 +220,21 @@ class ReliableEpochBasedTrainLoop(EpochBasedTrainLoop):
             mmengine's ``EpochBasedTrainLoop``.
         seed_per_sample (bool): seed each frame's pipeline (default True).
         max_bad_frames (int): frames that may fail before training stops (default 0).
+        val_at_end (bool): validate after the last epoch (default True; mmengine always
+            does).  False: no validation after the last epoch, even at a multiple of
+            ``val_interval``: the caller evaluates the final model (the main job tests
+            the last checkpoint anyway, with pictures; validating it first would do the
+            work twice).
     """
 
     def __init__(self, runner, dataloader: Union[DataLoader, Dict], max_epochs: int,
                  val_begin: int = 1, val_interval: int = 1,
                  dynamic_intervals: Optional[List[Tuple[int, int]]] = None,
-                 seed_per_sample: bool = True, max_bad_frames: int = 0) -> None:
+                 seed_per_sample: bool = True, max_bad_frames: int = 0,
+                 val_at_end: bool = True) -> None:
         super().__init__(runner, dataloader, max_epochs, val_begin=val_begin,
                          val_interval=val_interval, dynamic_intervals=dynamic_intervals)
+        self.val_at_end = bool(val_at_end)
         self.seed_per_sample = seed_per_sample
         self.max_bad_frames = int(max_bad_frames)
         self.dataloader = _rebuild_dataloader(
@@ -239,6 +246,21 @@ class ReliableEpochBasedTrainLoop(EpochBasedTrainLoop):
             bs.sampler = self._sampler
         self._reported_bad = 0
         self._gc_frozen = False
+
+    def run(self) -> torch.nn.Module:
+        """Train (mmengine's loop; after the last epoch a validation only with
+        ``val_at_end``)."""
+        self.runner.call_hook('before_train')
+        while self._epoch < self._max_epochs and not self.stop_training:
+            self.run_epoch()
+            self._decide_current_val_interval()
+            last = self._epoch == self._max_epochs
+            due = self._epoch % self.val_interval == 0 or last
+            if (self.runner.val_loop is not None and self._epoch >= self.val_begin
+                    and due and (self.val_at_end or not last)):
+                self.runner.val_loop.run()
+        self.runner.call_hook('after_train')
+        return self.runner.model
 
     def _skip_plan(self) -> int:
         """Batches of the current epoch already trained (resumed mid-epoch), else 0."""

@@ -68,6 +68,8 @@ class DenseProposalHead(BaseModule):
         reg_loss_weights (dict, optional): extra per-loss factors on top, e.g.
             ``dict(loss_center=4.0)`` (names as the decoder head's losses).
         nms_kernel (int): max-pool kernel of the local-maximum selection.
+        num_keypoints (int): keypoint offsets per cell (16 with the decoder head's
+            ``with_keypoints``: set by the detector), else 0.
         fine_channels (int, optional): channels of a finer backbone feature (the
             detector's ``fine_feature_index``, e.g. the stride-4 stage): the conv
             tower's output is upsampled (bilinear) to its size and added to a 1x1
@@ -91,6 +93,7 @@ class DenseProposalHead(BaseModule):
                  reg_loss_weights: Optional[dict] = None,
                  nms_kernel: int = 3,
                  fine_channels: Optional[int] = None,
+                 num_keypoints: int = 0,
                  init_cfg=None) -> None:
         super().__init__(init_cfg=init_cfg)
         self.num_classes = num_classes
@@ -115,8 +118,10 @@ class DenseProposalHead(BaseModule):
         for _ in range(num_convs):
             tower += [nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True)]
         self.tower = nn.Sequential(*tower)
-        # outputs: class (K), centre offset (2), lrtb (4), depth (3), size (3), heading
-        self.splits = (num_classes, 2, 4, 3, 3, 2 * num_angle_bins)
+        # outputs: class (K), centre offset (2), lrtb (4), depth (3), size (3), heading,
+        # keypoints (num_keypoints, may be 0)
+        self.num_keypoints = int(num_keypoints)
+        self.splits = (num_classes, 2, 4, 3, 3, 2 * num_angle_bins, self.num_keypoints)
         self.out_conv = nn.Conv2d(c, sum(self.splits), 1)
         self.loss_heatmap = MODELS.build(loss_heatmap)
         # query selection: content from the selected tokens, position from the centre
@@ -174,7 +179,7 @@ class DenseProposalHead(BaseModule):
             pred_in = self.tower(fmap)
         bsz, _, h, w = fmap.shape
         out = self.out_conv(pred_in).flatten(2).transpose(1, 2)  # (B, N, O)
-        cls, off, lrtb, depth, dims, angle = torch.split(out, self.splits, dim=-1)
+        cls, off, lrtb, depth, dims, angle, kpt = torch.split(out, self.splits, dim=-1)
         in_h, in_w = batch_img_metas[0].get('batch_input_shape',
                                             batch_img_metas[0]['img_shape'][:2])
         sx, sy = float(in_w) / w, float(in_h) / h
@@ -191,6 +196,8 @@ class DenseProposalHead(BaseModule):
                    ground_log_var=depth[..., 2], dim_res=dims,
                    angle_cls=angle[..., :self.num_angle_bins],
                    angle_res=angle[..., self.num_angle_bins:])
+        if self.num_keypoints:
+            raw['kpt'] = kpt
         res = dict(raw, center=center, lrtb=lrtb.sigmoid())
         res = {k: v[None] for k, v in res.items()}
         res = {k: v[0] for k, v in bbox_head.finalize_depth(res, ground_map,

@@ -183,7 +183,9 @@ class MonoGAE(Base3DDetector):
             proposal_head.setdefault('type', 'DenseProposalHead')
             proposal_head.update(num_classes=self.bbox_head.num_classes,
                                  embed_dims=self.embed_dims,
-                                 num_angle_bins=self.bbox_head.num_angle_bins)
+                                 num_angle_bins=self.bbox_head.num_angle_bins,
+                                 num_keypoints=16 if getattr(
+                                     self.bbox_head, 'with_keypoints', False) else 0)
             self.proposal_head = MODELS.build(proposal_head)
         else:
             self.query_embedding = nn.Embedding(num_queries, self.embed_dims * 2)

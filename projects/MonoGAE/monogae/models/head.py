@@ -19,7 +19,12 @@ Per query and decoder layer (MonoDETR's conventions where the paper is silent):
 * 3D size (MLP, 3 outputs): residual ``(l, h, w)`` added to the class mean size
   (class of the matched ground truth in training, predicted class at test time);
 * heading (MLP, 2 * num_bins outputs): bin logits and per-bin residuals of the
-  observation angle alpha (bins centred at ``k * 2 pi / num_bins``).
+  observation angle alpha (bins centred at ``k * 2 pi / num_bins``);
+* keypoints (``with_keypoints``; MLP, 16 outputs): the projections of the 8 box corners
+  as offsets from the projected gravity centre, normalised by (W, H), an auxiliary
+  L1 target (``loss_kpt``, corners in front of the camera only) that gives the shared
+  features the box's image geometry point by point (MonoFlex / RTM3D supervise the
+  same keypoints).
 
 Training: mmdet's ``HungarianAssigner`` per image and decoder layer with focal-class,
 2D-box L1, GIoU and projected-centre L1 costs; losses (weights from the config; the
@@ -48,7 +53,41 @@ from torch import Tensor, nn
 from .coder import (as_cam2img_tensor, bin_to_angle, boxes_to_original,
                     center_lrtb_to_xyxy, decode_boxes, depth_to_logit, encode_targets)
 
-__all__ = ['MonoGAEHead', 'threshold_scores']
+__all__ = ['MonoGAEHead', 'threshold_scores', 'keypoint_targets']
+
+
+def keypoint_targets(boxes_3d: Tensor, centers_2d: Tensor, cam2img: Tensor,
+                     img_shape: Sequence[int], min_depth: float = 0.1
+                     ) -> Tuple[Tensor, Tensor]:
+    """The 8 corners of camera boxes projected to the image, as offsets from the
+    projected gravity centres.
+
+    Args:
+        boxes_3d: (N, 7) bottom-centre boxes ``[x, y, z, l, h, w, ry]`` in the camera
+            frame of the network input (x right, y down, z forward; metres).
+        centers_2d: (N, 2) projected gravity centres (input pixels).
+        cam2img: (4, 4) intrinsics of the network input.
+        img_shape: ``(H, W)`` of the network input.
+    Returns:
+        ``kpt`` (N, 16): ``(du_0, dv_0, ..., du_7, dv_7)`` normalised by (W, H), in
+        mmdet3d's corner order of :attr:`CameraInstance3DBoxes.corners`; ``valid``
+        (N, 8) bool: the corner lies at least ``min_depth`` in front of the camera
+        (others get offset 0 and no loss).
+    """
+    n = boxes_3d.shape[0]
+    if n == 0:
+        return boxes_3d.new_zeros((0, 16)), torch.zeros((0, 8), dtype=torch.bool,
+                                                         device=boxes_3d.device)
+    corners = CameraInstance3DBoxes(boxes_3d, box_dim=7, origin=(0.5, 1.0, 0.5)).corners
+    pts = corners.reshape(-1, 3) @ cam2img[:3, :3].T + cam2img[:3, 3]
+    z = pts[:, 2]
+    valid = z >= min_depth
+    uv = pts[:, :2] / z.clamp(min=min_depth)[:, None]
+    h, w = float(img_shape[0]), float(img_shape[1])
+    off = (uv.reshape(n, 8, 2) - centers_2d[:, None, :]) / uv.new_tensor([w, h])
+    valid = valid.reshape(n, 8)
+    off = torch.where(valid[..., None], off, torch.zeros_like(off))
+    return off.reshape(n, 16), valid
 
 
 def threshold_scores(instances) -> Tensor:
@@ -104,7 +143,9 @@ class MonoGAEHead(BaseModule):
             the projected centre: the decoder starts from the dense head's boxes and
             refines them instead of learning every attribute anew from the query
             content.  The residual layers start at zero.
-        loss_* (dict): loss configs.  train_cfg (dict): ``assigner``.
+        with_keypoints (bool): predict and supervise the 8 projected box corners
+            (module docstring); auxiliary, the decoded boxes do not use them.
+        loss_* (dict): loss configs (``loss_kpt``: the keypoints').  train_cfg (dict): ``assigner``.
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
             ``depth_score`` (bool, default False): multiply each score by the depth
             confidence ``exp(-sigma)``, ``sigma = exp(depth_log_var)`` the Laplacian
@@ -126,6 +167,7 @@ class MonoGAEHead(BaseModule):
                  depth_from_ground: Optional[str] = None,
                  ground_stride: int = 16,
                  refine_proposals: bool = False,
+                 with_keypoints: bool = False,
                  loss_cls: dict = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0,
                                        alpha=0.25, loss_weight=2.0),
                  loss_bbox: dict = dict(type='mmdet.L1Loss', loss_weight=10.0),
@@ -135,6 +177,7 @@ class MonoGAEHead(BaseModule):
                  loss_angle: dict = dict(type='MultiBinAngleLoss', num_bins=12,
                                          loss_weight=1.0),
                  loss_depth: dict = dict(type='LaplacianDepthLoss', loss_weight=1.0),
+                 loss_kpt: dict = dict(type='mmdet.L1Loss', loss_weight=2.0),
                  train_cfg: Optional[dict] = None,
                  test_cfg: Optional[dict] = None,
                  init_cfg=None) -> None:
@@ -151,6 +194,7 @@ class MonoGAEHead(BaseModule):
         self.depth_from_ground = depth_from_ground
         self.ground_stride = ground_stride
         self.refine_proposals = bool(refine_proposals)
+        self.with_keypoints = bool(with_keypoints)
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
         self.train_cfg.setdefault('assigner', _default_assigner())
@@ -176,6 +220,7 @@ class MonoGAEHead(BaseModule):
             raise ValueError('loss_angle.num_bins must equal num_angle_bins')
         self.loss_angle = MODELS.build(loss_angle)
         self.loss_depth = MODELS.build(loss_depth)
+        self.loss_kpt = MODELS.build(loss_kpt) if self.with_keypoints else None
         self.num_skipped_gt = 0
         self._init_layers()
 
@@ -189,6 +234,8 @@ class MonoGAEHead(BaseModule):
         self.dim_branches = nn.ModuleList([MLP(c, c, 3, 2) for _ in range(n)])
         self.angle_branches = nn.ModuleList(
             [MLP(c, c, 2 * self.num_angle_bins, 2) for _ in range(n)])
+        if self.with_keypoints:
+            self.kpt_branches = nn.ModuleList([MLP(c, c, 16, 2) for _ in range(n)])
         self._reset_output_layers()
 
     def _reset_output_layers(self) -> None:
@@ -211,6 +258,10 @@ class MonoGAEHead(BaseModule):
             last = self.dim_branches[i].layers[-1]
             nn.init.normal_(last.weight, std=1e-3)
             nn.init.zeros_(last.bias)
+            if self.with_keypoints:
+                last = self.kpt_branches[i].layers[-1]
+                nn.init.normal_(last.weight, std=1e-3)
+                nn.init.zeros_(last.bias)
             if self.refine_proposals:
                 nn.init.normal_(self.cls_branches[i].weight, std=1e-3)
                 last = self.angle_branches[i].layers[-1]
@@ -232,8 +283,11 @@ class MonoGAEHead(BaseModule):
         depth_out = self.depth_branches[idx](hidden)
         dim_res = self.dim_branches[idx](hidden)
         angle = self.angle_branches[idx](hidden)
+        kpt = self.kpt_branches[idx](hidden) if self.with_keypoints else None
         if proposals is not None:  # residuals on the raw dense outputs
             base = proposals
+            if kpt is not None:
+                kpt = kpt + base['kpt']
             cls = cls + base['cls']
             reg = torch.cat([reg[..., :2], reg[..., 2:6] + base['lrtb_logit']], -1)
             n = depth_out.shape[-1]
@@ -242,7 +296,7 @@ class MonoGAEHead(BaseModule):
                 [base['depth_logit'], base['depth_log_var'], lv_ground][:n], -1)
             dim_res = dim_res + base['dim_res']
             angle = angle + torch.cat([base['angle_cls'], base['angle_res']], -1)
-        return dict(
+        out = dict(
             cls=cls,
             center=(reg[..., :2] + inverse_sigmoid(reference)).sigmoid(),
             lrtb=reg[..., 2:6].sigmoid(),
@@ -253,6 +307,9 @@ class MonoGAEHead(BaseModule):
             dim_res=dim_res,
             angle_cls=angle[..., :self.num_angle_bins],
             angle_res=angle[..., self.num_angle_bins:])
+        if kpt is not None:
+            out['kpt'] = kpt
+        return out
 
     def ground_depth(self, center: Tensor, height: Tensor, batch_img_metas: List[dict],
                      ground_map: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
@@ -423,6 +480,12 @@ class MonoGAEHead(BaseModule):
                     labels[ok]
             tgt = encode_targets(boxes3d, b2d, c2d, ds.metainfo['img_shape'],
                                  self.num_angle_bins, depths=dep)
+            if self.with_keypoints:
+                if 'cam2img' not in ds.metainfo:
+                    raise KeyError(f'sample {sid}: with_keypoints needs cam2img in metainfo')
+                cam = as_cam2img_tensor(ds.metainfo['cam2img'], boxes3d, name='cam2img')
+                tgt['kpt'], tgt['kpt_valid'] = keypoint_targets(
+                    boxes3d, c2d, cam, ds.metainfo['img_shape'])
             tgt['labels'] = labels
             gts.append(tgt)
         return gts
@@ -471,9 +534,12 @@ class MonoGAEHead(BaseModule):
         offsets = [0]
         for gt in gts:
             offsets.append(offsets[-1] + len(gt['labels']))
+        keys = ('labels', 'center', 'lrtb', 'depth', 'dims', 'alpha_bin', 'alpha_res',
+                'bboxes_2d')
+        if 'kpt' in layer_out:
+            keys += ('kpt', 'kpt_valid')
         cat = {key: torch.cat([gt[key] for gt in gts]).to(layer_out['cls'].device)
-               for key in ('labels', 'center', 'lrtb', 'depth', 'dims', 'alpha_bin',
-                           'alpha_res', 'bboxes_2d')}
+               for key in keys}
         offs = torch.as_tensor(offsets[:-1], dtype=torch.long, device=b_idx.device)
         flat_g = offs[b_idx] + g_idx if len(b_idx) else g_idx
         tgt = {key: v[flat_g] for key, v in cat.items()}
@@ -503,6 +569,10 @@ class MonoGAEHead(BaseModule):
                                                avg_factor=num_pos)
         losses['loss_depth'] = self.loss_depth(sel['depth'], sel['depth_log_var'],
                                                tgt['depth'], avg_factor=num_pos)
+        if 'kpt' in sel:
+            weight = tgt['kpt_valid'].to(sel['kpt'].dtype).repeat_interleave(2, dim=-1)
+            losses['loss_kpt'] = self.loss_kpt(sel['kpt'], tgt['kpt'], weight=weight,
+                                               avg_factor=num_pos)
         if 'depth_ground' in sel:
             # each candidate is also supervised with its own uncertainty
             losses['loss_depth_direct'] = self.loss_depth(
