@@ -433,3 +433,46 @@ def test_keypoints_are_predicted_refined_and_trained_by_both_heads():
     plain.train()
     data = plain.data_preprocessor(copy.deepcopy(batch), True)
     assert not any('kpt' in k for k in plain.loss(data['inputs'], data['data_samples']))
+
+
+def test_scene_depth_targets_ground_and_nearest_box_and_training():
+    """scene_depth_weight: per cell the ray-plane depth of denorm (Eq. 5), the depth
+    of the nearest object whose 2D box holds the cell centre, nothing above the
+    horizon; the loss trains the dense head's extra channel."""
+    model = _model(reg_radius=1, scene_depth_weight=1.0)
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    data, gts = _head_gts(model, batch)
+    metas = [ds.metainfo for ds in data['data_samples']]
+    model.train()
+    head_in, _ = model._run(data['inputs'], data['data_samples'])
+    dense = head_in['dense_outs']
+    assert dense['scene_log_depth'].shape == dense['cls'].shape[:2]
+    z, ok = model.proposal_head.scene_depth_targets(gts, dense, metas)
+    h, w = dense['grid']
+    sx, sy = dense['stride']
+    for b, (gt, meta) in enumerate(zip(gts, metas)):
+        K = torch.as_tensor(meta['cam2img'], dtype=torch.float32)[:3, :3]
+        a, bb, c, d = (float(v) for v in meta['denorm'])
+        boxes = gt['bboxes_2d']
+        for cell in range(0, h * w, 7):
+            u, v = ((cell % w) + 0.5) * sx, ((cell // w) + 0.5) * sy
+            inside = [(float(gt['depth'][j]) if boxes[j, 0] <= u <= boxes[j, 2] and
+                       boxes[j, 1] <= v <= boxes[j, 3] else None) for j in range(len(boxes))]
+            inside = [x for x in inside if x is not None]
+            ray = torch.linalg.solve(K, torch.tensor([u, v, 1.0]))
+            ray = ray / ray[2]
+            den = a * float(ray[0]) + bb * float(ray[1]) + c
+            ground = -d / den if den != 0 else -1.0
+            if inside:
+                assert bool(ok[b, cell]) and float(z[b, cell]) == pytest.approx(min(inside))
+            elif 0.5 < ground < 300:
+                assert bool(ok[b, cell])
+                assert float(z[b, cell]) == pytest.approx(ground, rel=1e-4)
+            else:
+                assert not bool(ok[b, cell])
+    assert ok.any() and not ok.all()  # the fake frames show some sky
+    losses = model.loss(data['inputs'], data['data_samples'])
+    loss = losses['enc.loss_scene_depth']
+    assert torch.isfinite(loss) and loss > 0
+    loss.backward()
+    assert model.proposal_head.out_conv.weight.grad[-1].abs().sum() > 0

@@ -42,7 +42,7 @@ from .coder import depth_to_logit
 __all__ = ['DenseProposalHead']
 
 # entries of the dense outputs that are not per-cell predictions
-_NOT_PREDICTIONS = ('feat', 'grid', 'stride', 'raw')
+_NOT_PREDICTIONS = ('feat', 'grid', 'stride', 'raw', 'scene_log_depth')
 
 
 @MODELS.register_module()
@@ -68,6 +68,15 @@ class DenseProposalHead(BaseModule):
         reg_loss_weights (dict, optional): extra per-loss factors on top, e.g.
             ``dict(loss_center=4.0)`` (names as the decoder head's losses).
         nms_kernel (int): max-pool kernel of the local-maximum selection.
+        scene_depth_weight (float): > 0 adds a dense auxiliary target, the scene depth
+            of every cell (the ray through the cell centre meets the frame's ground
+            plane ``denorm``; cells inside an object's 2D box take the depth of the
+            nearest such object; cells above the horizon and outside boxes are
+            ignored), predicted as a log-depth and trained with L1 on it times this
+            weight (``enc.loss_scene_depth``).  Every cell, not just the ~3x3 cells
+            of each object, then teaches the shared features the perspective of the
+            camera (MonoDETR supervises an object-wise depth map the same way; the
+            ground plane fills in the background).  0: off.
         num_keypoints (int): keypoint offsets per cell (16 with the decoder head's
             ``with_keypoints``: set by the detector), else 0.
         fine_channels (int, optional): channels of a finer backbone feature (the
@@ -94,6 +103,7 @@ class DenseProposalHead(BaseModule):
                  nms_kernel: int = 3,
                  fine_channels: Optional[int] = None,
                  num_keypoints: int = 0,
+                 scene_depth_weight: float = 0.0,
                  init_cfg=None) -> None:
         super().__init__(init_cfg=init_cfg)
         self.num_classes = num_classes
@@ -121,7 +131,9 @@ class DenseProposalHead(BaseModule):
         # outputs: class (K), centre offset (2), lrtb (4), depth (3), size (3), heading,
         # keypoints (num_keypoints, may be 0)
         self.num_keypoints = int(num_keypoints)
-        self.splits = (num_classes, 2, 4, 3, 3, 2 * num_angle_bins, self.num_keypoints)
+        self.scene_depth_weight = float(scene_depth_weight)
+        self.splits = (num_classes, 2, 4, 3, 3, 2 * num_angle_bins, self.num_keypoints,
+                       1 if self.scene_depth_weight > 0 else 0)
         self.out_conv = nn.Conv2d(c, sum(self.splits), 1)
         self.loss_heatmap = MODELS.build(loss_heatmap)
         # query selection: content from the selected tokens, position from the centre
@@ -179,7 +191,8 @@ class DenseProposalHead(BaseModule):
             pred_in = self.tower(fmap)
         bsz, _, h, w = fmap.shape
         out = self.out_conv(pred_in).flatten(2).transpose(1, 2)  # (B, N, O)
-        cls, off, lrtb, depth, dims, angle, kpt = torch.split(out, self.splits, dim=-1)
+        cls, off, lrtb, depth, dims, angle, kpt, scene = torch.split(out, self.splits,
+                                                                     dim=-1)
         in_h, in_w = batch_img_metas[0].get('batch_input_shape',
                                             batch_img_metas[0]['img_shape'][:2])
         sx, sy = float(in_w) / w, float(in_h) / h
@@ -203,6 +216,9 @@ class DenseProposalHead(BaseModule):
         res = {k: v[0] for k, v in bbox_head.finalize_depth(res, ground_map,
                                                             batch_img_metas).items()}
         res['feat'] = fmap.flatten(2).transpose(1, 2)
+        if self.scene_depth_weight > 0:  # (B, N) log-depth, starting at depth_bias_init
+            res['scene_log_depth'] = scene[..., 0] + float(
+                torch.tensor(float(self.depth_bias_init)).log())
         res['raw'] = raw
         res['grid'] = (h, w)
         res['stride'] = (sx, sy)
@@ -287,6 +303,54 @@ class DenseProposalHead(BaseModule):
             return heat, e, e, e
         return heat, torch.cat(b_idx), torch.cat(c_idx), torch.cat(g_idx)
 
+    def scene_depth_targets(self, gts: List[Dict[str, Tensor]], dense: Dict[str, Tensor],
+                            metas: List[dict]) -> Tuple[Tensor, Tensor]:
+        """Scene depth of every cell (see ``scene_depth_weight``): ``(depth (B, N),
+        valid (B, N))``, metres (camera z), cells row-major on the dense grid.
+
+        Ground: the ray through the cell centre (padded-input pixels) meets the
+        frame's ``denorm`` plane between 0.5 and 300 m in front of the camera.  Objects:
+        cells whose centre lies inside a ground-truth 2D box get the smallest depth of
+        the boxes holding them (the nearest object is the visible one).  Cells outside
+        the unpadded image are not valid."""
+        from monogae.ground import backproject_to_plane
+        from .coder import as_cam2img_tensor
+        h, w = dense['grid']
+        sx, sy = dense['stride']
+        ref = dense['cls']
+        ys, xs = torch.meshgrid(torch.arange(h, device=ref.device, dtype=torch.float32),
+                                torch.arange(w, device=ref.device, dtype=torch.float32),
+                                indexing='ij')
+        uv = torch.stack([(xs.reshape(-1) + 0.5) * sx, (ys.reshape(-1) + 0.5) * sy], -1)
+        depths, valids = [], []
+        for gt, meta in zip(gts, metas):
+            if meta.get('denorm', None) is None:
+                raise KeyError(f"sample {meta.get('sample_idx', '?')}: "
+                               "scene_depth_weight needs the frame's ground plane "
+                               "'denorm' in metainfo")
+            cam = as_cam2img_tensor(meta['cam2img'], uv, name='cam2img')
+            plane = torch.as_tensor(meta['denorm'], dtype=uv.dtype,
+                                    device=uv.device).reshape(4)
+            _, z, ok = backproject_to_plane(uv, cam, plane, min_depth=0.5,
+                                            max_depth=300.0, fill_value=0.0)
+            boxes = gt['bboxes_2d'].to(uv)
+            if len(boxes):
+                inside = ((uv[None, :, 0] >= boxes[:, None, 0]) &
+                          (uv[None, :, 0] <= boxes[:, None, 2]) &
+                          (uv[None, :, 1] >= boxes[:, None, 1]) &
+                          (uv[None, :, 1] <= boxes[:, None, 3]))  # (M, N)
+                obj = torch.where(inside, gt['depth'].to(uv)[:, None],
+                                  torch.full_like(inside, float('inf'), dtype=uv.dtype))
+                nearest = obj.min(0).values
+                has_obj = torch.isfinite(nearest)
+                z = torch.where(has_obj, nearest, z)
+                ok = ok | has_obj
+            img_h, img_w = meta['img_shape'][:2]
+            ok = ok & (uv[:, 0] < float(img_w)) & (uv[:, 1] < float(img_h))
+            depths.append(z)
+            valids.append(ok)
+        return torch.stack(depths), torch.stack(valids)
+
     def loss(self, dense: Dict[str, Tensor], gts: List[Dict[str, Tensor]],
              metas: List[dict], bbox_head) -> Dict[str, Tensor]:
         """``enc.loss_heatmap`` and ``enc.loss_*`` (the decoder head's regression
@@ -300,6 +364,12 @@ class DenseProposalHead(BaseModule):
         reg = bbox_head.loss_matched(outs, b_idx, c_idx, g_idx, gts, metas, with_cls=False)
         losses.update({k: v * self.reg_loss_weight * self.reg_loss_weights.get(k, 1.0)
                        for k, v in reg.items()})
+        if self.scene_depth_weight > 0:
+            z, ok = self.scene_depth_targets(gts, dense, metas)
+            pred = dense['scene_log_depth']
+            err = (pred - z.clamp(min=0.5).log()).abs() * ok.to(pred.dtype)
+            n = float(reduce_mean(ok.sum().to(pred.dtype)).clamp(min=1.0))
+            losses['loss_scene_depth'] = self.scene_depth_weight * err.sum() / n
         return {f'enc.{k}': v for k, v in losses.items()}
 
     def predictions(self, dense: Dict[str, Tensor]) -> Dict[str, Tensor]:
