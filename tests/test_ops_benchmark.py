@@ -171,3 +171,21 @@ def test_benchmark_tool_end_to_end_small(tmp_path):
     assert 0 < rep['flop_utilization'] < 1.5
     assert {'backbone', 'neck', 'encoder', 'decoder', 'ground'} <= set(rep['stages_ms'])
     assert rep['pipeline_fps'] is None and rep['pipeline_error']
+
+
+def test_benchmark_procs_reports_single_and_ddp_steps(tmp_path):
+    """tools/benchmark_procs.py: one process against two DDP processes on fake frames of
+    the small config, both step times and the speed-up in its JSON."""
+    out = tmp_path / 'procs.json'
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / 'tools' / 'benchmark_procs.py'), '--shape', '32',
+         '64', '--repeats', '1', '--warmup', '0', '--threads', '2', '--json', str(out)],
+        capture_output=True, text=True, timeout=300,
+        env=dict(os.environ, OMP_NUM_THREADS='1'))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res['procs'] == 2 and res['batch'] == 2 and res['matmul_peak_gflops'] > 0
+    assert res['single_step_ms'] > 0 and res['ddp_step_ms'] > 0
+    assert res['speedup'] == pytest.approx(res['single_step_ms'] / res['ddp_step_ms'],
+                                           rel=0.01)
+    assert 'speed-up of ddp' in proc.stdout
