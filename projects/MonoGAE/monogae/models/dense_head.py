@@ -379,4 +379,3 @@ class DenseProposalHead(BaseModule):
         scores = self.local_maxima(outs['cls'], dense['grid'])
         outs['cls'] = torch.logit(scores.clamp(1e-6, 1 - 1e-6))
         return outs
-

@@ -76,8 +76,8 @@ def keypoint_targets(boxes_3d: Tensor, centers_2d: Tensor, cam2img: Tensor,
     """
     n = boxes_3d.shape[0]
     if n == 0:
-        return boxes_3d.new_zeros((0, 16)), torch.zeros((0, 8), dtype=torch.bool,
-                                                         device=boxes_3d.device)
+        empty = torch.zeros((0, 8), dtype=torch.bool, device=boxes_3d.device)
+        return boxes_3d.new_zeros((0, 16)), empty
     corners = CameraInstance3DBoxes(boxes_3d, box_dim=7, origin=(0.5, 1.0, 0.5)).corners
     pts = corners.reshape(-1, 3) @ cam2img[:3, :3].T + cam2img[:3, 3]
     z = pts[:, 2]
@@ -145,7 +145,8 @@ class MonoGAEHead(BaseModule):
             content.  The residual layers start at zero.
         with_keypoints (bool): predict and supervise the 8 projected box corners
             (module docstring); auxiliary, the decoded boxes do not use them.
-        loss_* (dict): loss configs (``loss_kpt``: the keypoints').  train_cfg (dict): ``assigner``.
+        loss_* (dict): loss configs (``loss_kpt``: the keypoints').
+        train_cfg (dict): ``assigner``.
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
             ``depth_score`` (bool, default False): multiply each score by the depth
             confidence ``exp(-sigma)``, ``sigma = exp(depth_log_var)`` the Laplacian
