@@ -11,6 +11,7 @@
 * ``DistLossMeanHook`` averages the loss terms over the processes (fast, in-process
   gloo group with one process is not enough: 2 processes via torch.multiprocessing).
 """
+import copy
 import json
 import os
 import os.path as osp
@@ -113,10 +114,26 @@ def single(tiny_data, tmp_path_factory):
     return wd
 
 
+@pytest.fixture(scope='module')
+def single_bn(tiny_data, tmp_path_factory):
+    """1 process x batch 4 with training-mode BatchNorm in the backbone."""
+    wd = tmp_path_factory.mktemp('single_bn')
+    cfg = _config(tiny_data, wd, batch_size=4, frozen_bn=False)
+    p = subprocess.run([PY, osp.join(REPO, 'tools', 'train.py'), cfg, '--work-dir',
+                        str(wd)], env=_env(), capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return wd
+
+
 @pytest.mark.slow
-def test_dist_train_2x2_equals_1x4(tiny_data, single, tmp_path):
+@pytest.mark.parametrize('frozen_bn', [True, False])
+def test_dist_train_2x2_equals_1x4(tiny_data, frozen_bn, request, tmp_path):
+    """Frozen BatchNorm, and training-mode BatchNorm (CPUSyncBatchNorm, the CPU
+    wrapper's default: statistics over both processes' frames)."""
+    single = request.getfixturevalue('single' if frozen_bn else 'single_bn')
+    tol = 1e-5 if frozen_bn else 1e-4
     wd = tmp_path / 'dist'
-    cfg = _config(tiny_data, wd, batch_size=2)
+    cfg = _config(tiny_data, wd, batch_size=2, frozen_bn=frozen_bn)
     p = subprocess.run(['bash', osp.join(REPO, 'tools', 'dist_train.sh'), cfg, '2',
                         '--work-dir', str(wd)], env=_env(), capture_output=True, text=True,
                        timeout=900)
@@ -127,14 +144,16 @@ def test_dist_train_2x2_equals_1x4(tiny_data, single, tmp_path):
     assert sorted(ref) == sorted(got) == [1, 2, 3, 4]
     for step in ref:
         for key in ('loss', 'loss_cls', 'loss_bbox', 'loss_depth', 'loss_ground'):
-            # measured: equal to ~1e-7 (float rounding of the DDP gradient average)
-            assert got[step][key] == pytest.approx(ref[step][key], rel=1e-5), (step, key)
+            # measured: equal to ~1e-7 (float rounding of the DDP gradient average);
+            # with the BatchNorm statistics summed in another order ~1e-5 by step 3
+            # (per-process statistics instead: 9 % off at step 1, the check bites)
+            assert got[step][key] == pytest.approx(ref[step][key], rel=tol), (step, key)
     a = torch.load(str(single / 'epoch_2.pth'))['state_dict']
     b = torch.load(str(wd / 'epoch_2.pth'))['state_dict']
     assert a.keys() == b.keys()
     diffs = [float((a[k].float() - b[k].float()).abs().max()) for k in a
              if a[k].is_floating_point()]
-    assert max(diffs) < 1e-4
+    assert max(diffs) < (1e-4 if frozen_bn else 1e-3)
 
 
 def _test_cmd(cfg, ckpt, work_dir, nproc, submission):
@@ -184,3 +203,70 @@ def test_dist_test_corrupt_image_on_one_rank_stops_both(tiny_data, single, tmp_p
     assert p.returncode != 0
     out = p.stdout + p.stderr
     assert str(bad) in out and 'cannot be decoded' in out
+
+
+# --------------------------------------------- CPUSyncBatchNorm: 2 x batch 1 = 1 x batch 2
+def _sync_bn_worker(rank, port, out):
+    import torch.distributed as dist
+    torch.set_num_threads(1)
+    dist.init_process_group('gloo', init_method=f'tcp://127.0.0.1:{port}', rank=rank,
+                            world_size=2)
+    from monogae.engine.sync_bn import convert_cpu_sync_bn
+    torch.manual_seed(0)
+    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4))
+    with torch.no_grad():
+        ref[1].weight.uniform_(0.5, 1.5)
+        ref[1].bias.uniform_(-0.5, 0.5)
+    x = torch.randn(2, 3, 6, 7) * 3 + 1
+    r = torch.randn(2, 4, 4, 5)
+    net = convert_cpu_sync_bn(copy.deepcopy(ref))
+    xr = x[rank:rank + 1].clone().requires_grad_(True)
+    y = net(xr)
+    (y * r[rank:rank + 1]).sum().backward()
+    res = dict(y=y.detach().tolist(), dx=xr.grad.tolist(),
+               dw=net[1].weight.grad.tolist(), db=net[1].bias.grad.tolist(),
+               dconv=net[0].weight.grad.flatten().tolist(),
+               rm=net[1].running_mean.tolist(), rv=net[1].running_var.tolist(),
+               kind=type(net[1]).__name__)
+    net.eval()
+    res['eval'] = net(x[rank:rank + 1]).detach().tolist()
+    with open(osp.join(out, f'{rank}.json'), 'w') as f:
+        json.dump(res, f)
+    dist.destroy_process_group()
+
+
+def test_cpu_sync_batchnorm_two_processes_equal_one_batch(tmp_path):
+    """CPUSyncBatchNorm on 2 gloo processes x 1 frame: outputs, input gradients,
+    running statistics equal nn.BatchNorm2d on the batch of 2; the parameter gradients
+    summed over the processes equal the batch's (DDP averages them; the losses of
+    the processes add up to the batch's loss here)."""
+    import torch.multiprocessing as mp
+    mp.spawn(_sync_bn_worker, args=(_free_port(), str(tmp_path)), nprocs=2, join=True)
+    got = [json.load(open(tmp_path / f'{r}.json')) for r in (0, 1)]
+    assert got[0]['kind'] == 'CPUSyncBatchNorm'
+    torch.manual_seed(0)
+    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4))
+    with torch.no_grad():
+        ref[1].weight.uniform_(0.5, 1.5)
+        ref[1].bias.uniform_(-0.5, 0.5)
+    x = (torch.randn(2, 3, 6, 7) * 3 + 1).requires_grad_(True)
+    r = torch.randn(2, 4, 4, 5)
+    y = ref(x)
+    (y * r).sum().backward()
+
+    def t(key):
+        return torch.tensor([g[key] for g in got])
+
+    assert torch.allclose(t('y')[:, 0], y.detach(), atol=1e-5)
+    assert torch.allclose(t('dx')[:, 0], x.grad, atol=1e-5)
+    for key, want in (('dw', ref[1].weight.grad), ('db', ref[1].bias.grad),
+                      ('dconv', ref[0].weight.grad.flatten())):
+        assert torch.allclose(t(key).sum(0), want, atol=1e-4), key
+    for rank in (0, 1):
+        assert torch.allclose(torch.tensor(got[rank]['rm']), ref[1].running_mean, atol=1e-6)
+        assert torch.allclose(torch.tensor(got[rank]['rv']), ref[1].running_var, atol=1e-5)
+    ref.eval()
+    assert torch.allclose(t('eval')[:, 0], ref(x).detach(), atol=1e-5)
+    # per-process statistics (plain BatchNorm on one frame) would differ: the check bites
+    solo = copy.deepcopy(ref).train()
+    assert not torch.allclose(solo(x[:1]).detach(), y[:1].detach(), atol=1e-3)

@@ -17,8 +17,9 @@ Imported first by ``monogae/__init__.py``; :func:`apply` is idempotent.
    ``mmengine.dist.utils._init_dist_pytorch`` always calls ``torch.cuda.set_device``,
    which raises on a CPU build of torch.  Without CUDA the process group is initialised
    directly (gloo).  :func:`cpu_distributed_cfg` gives the matching runner settings (gloo
-   backend, a DDP wrapper without ``device_ids``); ``tools/train.py`` and ``tools/test.py``
-   apply them when CUDA is absent.
+   backend, a DDP wrapper without ``device_ids`` that also synchronises BatchNorm, see
+   ``monogae.engine.sync_bn``); ``tools/train.py`` and ``tools/test.py`` apply them when
+   CUDA is absent.
 """
 import _codecs
 import pickle
@@ -96,7 +97,11 @@ def cpu_distributed_cfg(cfg):
     env_cfg = cfg.setdefault('env_cfg', {})
     dist_cfg = env_cfg.setdefault('dist_cfg', {})
     dist_cfg['backend'] = 'gloo'
-    wrapper = cfg.get('model_wrapper_cfg', None) or dict(type='MMDistributedDataParallel')
+    # BatchNorm statistics over the whole distributed batch (monogae.engine.sync_bn;
+    # torch's SyncBatchNorm is CUDA-only) unless the config says cpu_sync_bn=False
+    default = 'CPUSyncBNDistributedDataParallel' if cfg.get('cpu_sync_bn', True) else \
+        'MMDistributedDataParallel'
+    wrapper = cfg.get('model_wrapper_cfg', None) or dict(type=default)
     wrapper['device_ids'] = None
     wrapper.setdefault('find_unused_parameters', cfg.get('find_unused_parameters', False))
     cfg.model_wrapper_cfg = wrapper

@@ -7,6 +7,7 @@ from .hooks import DistLossMeanHook, NonFiniteLossHook, RNGStateHook, get_rng_st
 from .loops import (EpochSampler, ReliableDataset, ReliableEpochBasedTrainLoop, SeededIndex,
                     sample_seed, seeded_rng)
 from .memory import MemoryMonitorHook, process_memory_kib
+from .sync_bn import CPUSyncBatchNorm, CPUSyncBNDistributedDataParallel, convert_cpu_sync_bn
 from .runtime import (check_checkpoint, find_resumable_checkpoint, load_run_config,
                       reliable_train_cfg, remove_stale_temp_files)
 from . import testing  # noqa: F401  (registers SelfKillHook for the crash tests)
@@ -17,5 +18,6 @@ __all__ = [
     'ReliableEpochBasedTrainLoop', 'ReliableDataset', 'EpochSampler', 'SeededIndex',
     'sample_seed', 'seeded_rng', 'reliable_train_cfg', 'check_checkpoint',
     'find_resumable_checkpoint', 'load_run_config', 'remove_stale_temp_files', 'MemoryMonitorHook',
-    'process_memory_kib'
+    'process_memory_kib', 'CPUSyncBatchNorm', 'CPUSyncBNDistributedDataParallel',
+    'convert_cpu_sync_bn'
 ]
