@@ -19,6 +19,10 @@ model = dict(
                    # selected cell (residuals on all attributes; docs/learning.md, row N:
                    # Car AP3D 4.40 -> 8.98, AP2D 49.3 -> 62.4 after the same 1200 steps)
                    refine_proposals=True,
+                   # the 8 projected box corners as an auxiliary target of the dense head
+                   # and the decoder (docs/learning.md, row KP: Car AP3D 9.32 -> 12.87,
+                   # centre 3.1 -> 2.7 px after the same 1200 steps)
+                   with_keypoints=True,
                    # heading and 3D size weighted x4 (paper: 1): with features learned
                    # from scratch the 2D losses otherwise dominate the shared layers
                    # (docs/learning.md, row E)
