@@ -183,7 +183,7 @@ def test_procs_split_the_batch_and_launch_torchrun(tmp_path, monkeypatch):
         raise Stop
 
     monkeypatch.setattr(demo.Stages, 'run', run)
-    monkeypatch.setenv('OMP_NUM_THREADS', '2')
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
     base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
     with pytest.raises(Stop):
         demo.main(base + ['--procs', '2'])

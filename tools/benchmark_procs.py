@@ -51,6 +51,9 @@ def parse_args(argv=None):
     p.add_argument('--shape', type=int, nargs=2, default=(288, 480), metavar=('H', 'W'))
     p.add_argument('--warmup', type=int, default=2)
     p.add_argument('--repeats', type=int, default=10)
+    p.add_argument('--no-sync-bn', action='store_true',
+                   help='ddp with per-process BatchNorm (default: CPUSyncBatchNorm, as '
+                        'the CPU training wrapper)')
     p.add_argument('--json', default=None)
     args = p.parse_args(argv)
     if args.procs < 2 or args.batch % args.procs:
@@ -58,13 +61,14 @@ def parse_args(argv=None):
     return args
 
 
-def _steps(cfg, shape, batch, warmup, repeats, seed, ddp=False):
+def _steps(cfg, shape, batch, warmup, repeats, seed, ddp=False, sync_bn=True):
     """Median seconds of ``model.train_step`` (fake frames of ``seed``)."""
     model = bm.build_model(cfg, torch.device('cpu'))
     if ddp:
         from mmengine.model import MMDistributedDataParallel
-        model = MMDistributedDataParallel(module=model, device_ids=None,
-                                          broadcast_buffers=False)
+        from monogae.engine import CPUSyncBNDistributedDataParallel
+        wrapper = CPUSyncBNDistributedDataParallel if sync_bn else MMDistributedDataParallel
+        model = wrapper(module=model, device_ids=None, broadcast_buffers=False)
     data = bm.fake_data(cfg, shape, batch, seed=seed)
     times = bm.time_train(model, data, cfg, torch.device('cpu'), warmup, repeats)
     return bm._median(times) / 1e3
@@ -78,7 +82,7 @@ def _worker(rank, world, port, args, out):
     cfg = bm.load_config(args.config)
     torch.manual_seed(0)
     sec = _steps(cfg, tuple(args.shape), args.batch // world, args.warmup, args.repeats,
-                 seed=rank, ddp=True)
+                 seed=rank, ddp=True, sync_bn=not args.no_sync_bn)
     t = torch.tensor([sec])
     dist.all_reduce(t, op=dist.ReduceOp.MAX)
     if rank == 0:
@@ -108,10 +112,12 @@ def run(args):
         ddp = json.load(f)['step_s']
     os.remove(out)
     per = max(1, args.threads // args.procs)
+    bn = 'per-process BatchNorm' if args.no_sync_bn else 'CPUSyncBatchNorm'
     print(f'ddp:    {args.procs} processes x {per} threads, batch {args.batch // args.procs} '
-          f'each: {ddp * 1e3:.0f} ms per step ({time.time() - t0:.0f} s)')
+          f'each, {bn}: {ddp * 1e3:.0f} ms per step ({time.time() - t0:.0f} s)')
     res = dict(config=args.config, matmul_peak_gflops=round(peak, 1), batch=args.batch,
                threads=args.threads, procs=args.procs, shape=list(args.shape),
+               sync_bn=not args.no_sync_bn,
                single_step_ms=round(single * 1e3, 1), ddp_step_ms=round(ddp * 1e3, 1),
                speedup=round(single / ddp, 3))
     print(f'speed-up of ddp: x{res["speedup"]:.2f}')

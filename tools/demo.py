@@ -59,10 +59,11 @@ def parse_args(argv=None):
                    help='work dir of an earlier run of the same variant and seed: reuse its '
                         'synthetic data and info files (stages 1-2 skipped; A/B runs)')
     p.add_argument('--procs', type=int, default=None,
-                   help='training processes (torchrun, gloo without CUDA; the batch is '
-                        'split over them, the threads too). Default: 2 on a CPU '
-                        'machine with 2 or more cores (one thread each: faster steps than '
-                        'one process with two threads), else 1')
+                   help='training processes (torchrun, gloo without CUDA, BatchNorm '
+                        'statistics over all of them; the batch is split over them, the '
+                        'threads too). Default 1: on a 2-core CPU the BatchNorm '
+                        'synchronisation over gloo costs more than the second process '
+                        'gains (tools/benchmark_procs.py)')
     p.add_argument('--cfg-options', nargs='+', default=[],
                    help='extra config overrides (key=value) for training and evaluation')
     return p.parse_args(argv)
@@ -213,13 +214,11 @@ def schedule_options(schedulers, epochs):
 
 
 def default_procs():
-    """Training processes of the main job: 2 on a CPU machine with >= 2 cores (PyTorch
-    spreads a small model's step badly over two threads; two one-thread processes each
-    take half the batch), 1 with CUDA or on a single core."""
-    import torch
-    if torch.cuda.is_available():
-        return 1
-    return 2 if (os.cpu_count() or 1) >= 2 else 1
+    """Training processes of the main job: 1.  (Measured with tools/benchmark_procs.py
+    on a 2-core CPU, batch 2: two one-thread processes step 1.24x faster than one
+    two-thread process with per-process BatchNorm, which learns worse from one frame's
+    statistics, and 0.88x with the statistics synchronised over gloo.)"""
+    return 1
 
 
 def free_port() -> int:
