@@ -58,12 +58,13 @@ def parse_args(argv=None):
     p.add_argument('--data-from', default=None,
                    help='work dir of an earlier run of the same variant and seed: reuse its '
                         'synthetic data and info files (stages 1-2 skipped; A/B runs)')
-    p.add_argument('--procs', type=int, default=None,
+    p.add_argument('--procs', type=int, default=1,
                    help='training processes (torchrun, gloo without CUDA, BatchNorm '
                         'statistics over all of them; the batch is split over them, the '
                         'threads too). Default 1: on a 2-core CPU the BatchNorm '
                         'synchronisation over gloo costs more than the second process '
-                        'gains (tools/benchmark_procs.py)')
+                        'gains (measured with tools/benchmark_procs.py: x0.88; x1.24 '
+                        'with per-process BatchNorm, which learns worse)')
     p.add_argument('--cfg-options', nargs='+', default=[],
                    help='extra config overrides (key=value) for training and evaluation')
     return p.parse_args(argv)
@@ -213,14 +214,6 @@ def schedule_options(schedulers, epochs):
     return opts
 
 
-def default_procs():
-    """Training processes of the main job: 1.  (Measured with tools/benchmark_procs.py
-    on a 2-core CPU, batch 2: two one-thread processes step 1.24x faster than one
-    two-thread process with per-process BatchNorm, which learns worse from one frame's
-    statistics, and 0.88x with the statistics synchronised over gloo.)"""
-    return 1
-
-
 def free_port() -> int:
     import socket
     with socket.socket() as s:
@@ -340,7 +333,7 @@ def main(argv=None):
     for o in args.cfg_options:  # a batch size given on the command line
         if o.startswith('train_dataloader.batch_size='):
             batch = int(o.split('=', 1)[1])
-    procs = args.procs if args.procs is not None else default_procs()
+    procs = args.procs
     if procs < 1 or batch % procs:
         raise SystemExit(f'[demo] --procs {procs}: the batch of {batch} must split evenly '
                          'over the training processes')
