@@ -37,7 +37,7 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule, bias_init_with_prob
 from torch import Tensor, nn
 
-from .coder import depth_to_logit
+from .coder import as_cam2img_tensor, depth_to_logit
 
 __all__ = ['DenseProposalHead']
 
@@ -314,7 +314,6 @@ class DenseProposalHead(BaseModule):
         the boxes holding them (the nearest object is the visible one).  Cells outside
         the unpadded image are not valid."""
         from monogae.ground import backproject_to_plane
-        from .coder import as_cam2img_tensor
         h, w = dense['grid']
         sx, sy = dense['stride']
         ref = dense['cls']
