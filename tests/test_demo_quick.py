@@ -136,9 +136,13 @@ def test_data_from_reuses_matching_data_and_refuses_other_settings(tmp_path):
         demo.reuse_data(str(src), variant, 0)
 
 
-def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
-    """--train-seed: a second training run on the data of --seed (the spread of a row)."""
-    import pytest
+class _Stop(Exception):
+    pass
+
+
+def _intercepted_demo(tmp_path, monkeypatch):
+    """(demo module, earlier work dir with empty info files, list of the stages'
+    ``(name, cmd, env)``): the first stage run raises ``_Stop``."""
     demo = _demo_tool()
     src = tmp_path / 'earlier'
     (src / 'data').mkdir(parents=True)
@@ -146,19 +150,23 @@ def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
         (src / 'data' / f'dair_v2x_i_infos_{split}.pkl').write_bytes(b'')
     calls = []
 
-    class Stop(Exception):
-        pass
-
     def run(self, name, cmd, env=None):
-        calls.append((name, cmd))
-        raise Stop
+        calls.append((name, cmd, env))
+        raise _Stop
 
     monkeypatch.setattr(demo.Stages, 'run', run)
+    return demo, src, calls
+
+
+def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
+    """--train-seed: a second training run on the data of --seed (the spread of a row)."""
+    import pytest
+    demo, src, calls = _intercepted_demo(tmp_path, monkeypatch)
     for extra, want in (([], '0'), (['--train-seed', '3'], '3')):
         calls.clear()
-        with pytest.raises(Stop):
+        with pytest.raises(_Stop):
             demo.main(['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)] + extra)
-        (name, cmd), = calls
+        (name, cmd, _), = calls
         assert name == 'train'
         assert cmd[cmd.index('--seed') + 1] == want
 
@@ -168,24 +176,10 @@ def test_procs_split_the_batch_and_launch_torchrun(tmp_path, monkeypatch):
     threads too; --procs 1 runs tools/train.py itself; a batch that does not split
     evenly is refused."""
     import pytest
-    demo = _demo_tool()
-    src = tmp_path / 'earlier'
-    (src / 'data').mkdir(parents=True)
-    for split in ('train', 'val'):
-        (src / 'data' / f'dair_v2x_i_infos_{split}.pkl').write_bytes(b'')
-    calls = []
-
-    class Stop(Exception):
-        pass
-
-    def run(self, name, cmd, env=None):
-        calls.append((name, cmd, env))
-        raise Stop
-
-    monkeypatch.setattr(demo.Stages, 'run', run)
+    demo, src, calls = _intercepted_demo(tmp_path, monkeypatch)
     monkeypatch.setenv("OMP_NUM_THREADS", "2")
     base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
-    with pytest.raises(Stop):
+    with pytest.raises(_Stop):
         demo.main(base + ['--procs', '2'])
     (name, cmd, env), = calls
     assert name == 'train'
@@ -196,7 +190,7 @@ def test_procs_split_the_batch_and_launch_torchrun(tmp_path, monkeypatch):
         'train_dataloader.batch_size=1' in cmd
     assert env['OMP_NUM_THREADS'] == '1'
     calls.clear()
-    with pytest.raises(Stop):
+    with pytest.raises(_Stop):
         demo.main(base + ['--procs', '1'])
     (_, cmd, _), = calls
     assert cmd[1] == 'tools/train.py' and '--launcher' not in cmd
