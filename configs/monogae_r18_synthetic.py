@@ -20,8 +20,8 @@ model = dict(
                    # Car AP3D 4.40 -> 8.98, AP2D 49.3 -> 62.4 after the same 1200 steps)
                    refine_proposals=True,
                    # the 8 projected box corners as an auxiliary target of the dense head
-                   # and the decoder (docs/learning.md, row KP: Car AP3D 9.32 -> 12.87,
-                   # centre 3.1 -> 2.7 px after the same 1200 steps)
+                   # and the decoder (docs/learning.md, rows KP: Car AP3D 9.32 -> 12.87
+                   # and 7.46 -> 8.25 for two seeds, AP2D +2.7 / +3.9, same 1200 steps)
                    with_keypoints=True,
                    # heading and 3D size weighted x4 (paper: 1): with features learned
                    # from scratch the 2D losses otherwise dominate the shared layers
