@@ -206,19 +206,24 @@ def test_dist_test_corrupt_image_on_one_rank_stops_both(tiny_data, single, tmp_p
 
 
 # --------------------------------------------- CPUSyncBatchNorm: 2 x batch 1 = 1 x batch 2
+def _bn_reference():
+    """(conv + BatchNorm2d with non-trivial affine parameters, input (2, 3, 6, 7),
+    weights of the output for a loss), the same on every call."""
+    torch.manual_seed(0)
+    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4))
+    with torch.no_grad():
+        ref[1].weight.uniform_(0.5, 1.5)
+        ref[1].bias.uniform_(-0.5, 0.5)
+    return ref, torch.randn(2, 3, 6, 7) * 3 + 1, torch.randn(2, 4, 4, 5)
+
+
 def _sync_bn_worker(rank, port, out):
     import torch.distributed as dist
     torch.set_num_threads(1)
     dist.init_process_group('gloo', init_method=f'tcp://127.0.0.1:{port}', rank=rank,
                             world_size=2)
     from monogae.engine.sync_bn import convert_cpu_sync_bn
-    torch.manual_seed(0)
-    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4))
-    with torch.no_grad():
-        ref[1].weight.uniform_(0.5, 1.5)
-        ref[1].bias.uniform_(-0.5, 0.5)
-    x = torch.randn(2, 3, 6, 7) * 3 + 1
-    r = torch.randn(2, 4, 4, 5)
+    ref, x, r = _bn_reference()
     net = convert_cpu_sync_bn(copy.deepcopy(ref))
     xr = x[rank:rank + 1].clone().requires_grad_(True)
     y = net(xr)
@@ -244,13 +249,8 @@ def test_cpu_sync_batchnorm_two_processes_equal_one_batch(tmp_path):
     mp.spawn(_sync_bn_worker, args=(_free_port(), str(tmp_path)), nprocs=2, join=True)
     got = [json.load(open(tmp_path / f'{r}.json')) for r in (0, 1)]
     assert got[0]['kind'] == 'CPUSyncBatchNorm'
-    torch.manual_seed(0)
-    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4))
-    with torch.no_grad():
-        ref[1].weight.uniform_(0.5, 1.5)
-        ref[1].bias.uniform_(-0.5, 0.5)
-    x = (torch.randn(2, 3, 6, 7) * 3 + 1).requires_grad_(True)
-    r = torch.randn(2, 4, 4, 5)
+    ref, x, r = _bn_reference()
+    x.requires_grad_(True)
     y = ref(x)
     (y * r).sum().backward()
 

@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import os.path as osp
-import socket
 import sys
 import time
 
@@ -101,9 +100,8 @@ def run(args):
     single = _steps(cfg, tuple(args.shape), args.batch, args.warmup, args.repeats, seed=0)
     print(f'single: 1 process x {args.threads} threads, batch {args.batch}: '
           f'{single * 1e3:.0f} ms per step ({time.time() - t0:.0f} s)', flush=True)
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        port = s.getsockname()[1]
+    from torch.distributed.elastic.utils.distributed import get_free_port
+    port = get_free_port()
     out = osp.join(os.environ.get('TMPDIR', '/tmp'), f'benchmark_procs_{os.getpid()}.json')
     t0 = time.time()
     torch.multiprocessing.spawn(_worker, args=(args.procs, port, args, out),

@@ -214,16 +214,10 @@ def schedule_options(schedulers, epochs):
     return opts
 
 
-def free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
-
-
 def train_command(py, procs, args_after_script, threads=None):
     """``(cmd, env)`` of the training stage: ``tools/train.py`` itself for one process,
-    else ``torchrun`` with ``procs`` processes on a free port and ``--launcher pytorch``,
+    else ``torchrun --standalone`` (one node, a free port) with ``procs`` processes and
+    ``--launcher pytorch``,
     each with ``threads // procs`` OpenMP threads (``threads``: ``OMP_NUM_THREADS`` or
     the core count)."""
     env = dict(os.environ)
@@ -232,8 +226,8 @@ def train_command(py, procs, args_after_script, threads=None):
     if threads is None:
         threads = int(os.environ.get('OMP_NUM_THREADS', 0) or os.cpu_count() or 1)
     env['OMP_NUM_THREADS'] = str(max(1, threads // procs))
-    cmd = [py, '-m', 'torch.distributed.run', '--nnodes=1', f'--nproc_per_node={procs}',
-           '--master_addr=127.0.0.1', f'--master_port={free_port()}', 'tools/train.py']
+    cmd = [py, '-m', 'torch.distributed.run', '--standalone', f'--nproc_per_node={procs}',
+           'tools/train.py']
     cmd += args_after_script[:1] + ['--launcher', 'pytorch'] + args_after_script[1:]
     return cmd, env
 

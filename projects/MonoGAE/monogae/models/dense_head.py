@@ -25,6 +25,7 @@ Frames: cells are on the padded network input (stride ``in_w / w`` x ``in_h / h`
 pixels); centres and extents are normalised by the unpadded ``img_shape`` (W, H) as
 in :mod:`monogae.models.coder`.
 """
+import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -217,8 +218,7 @@ class DenseProposalHead(BaseModule):
                                                             batch_img_metas).items()}
         res['feat'] = fmap.flatten(2).transpose(1, 2)
         if self.scene_depth_weight > 0:  # (B, N) log-depth, starting at depth_bias_init
-            res['scene_log_depth'] = scene[..., 0] + float(
-                torch.tensor(float(self.depth_bias_init)).log())
+            res['scene_log_depth'] = scene[..., 0] + math.log(self.depth_bias_init)
         res['raw'] = raw
         res['grid'] = (h, w)
         res['stride'] = (sx, sy)

@@ -44,7 +44,7 @@ from mmengine.model import bias_init_with_prob
 from mmdet.models.layers.transformer import MLP, inverse_sigmoid
 from mmdet.utils import reduce_mean
 from mmdet3d.registry import MODELS, TASK_UTILS
-from mmdet3d.structures import CameraInstance3DBoxes
+from mmdet3d.structures import CameraInstance3DBoxes, points_cam2img
 from mmengine.logging import print_log
 from mmengine.model import BaseModule
 from mmengine.structures import InstanceData
@@ -79,10 +79,9 @@ def keypoint_targets(boxes_3d: Tensor, centers_2d: Tensor, cam2img: Tensor,
         empty = torch.zeros((0, 8), dtype=torch.bool, device=boxes_3d.device)
         return boxes_3d.new_zeros((0, 16)), empty
     corners = CameraInstance3DBoxes(boxes_3d, box_dim=7, origin=(0.5, 1.0, 0.5)).corners
-    pts = corners.reshape(-1, 3) @ cam2img[:3, :3].T + cam2img[:3, 3]
-    z = pts[:, 2]
-    valid = z >= min_depth
-    uv = pts[:, :2] / z.clamp(min=min_depth)[:, None]
+    uvz = points_cam2img(corners.reshape(-1, 3), cam2img, with_depth=True)
+    valid = uvz[:, 2] >= min_depth
+    uv = uvz[:, :2]
     h, w = float(img_shape[0]), float(img_shape[1])
     off = (uv.reshape(n, 8, 2) - centers_2d[:, None, :]) / uv.new_tensor([w, h])
     valid = valid.reshape(n, 8)
