@@ -7,6 +7,9 @@ Info files come from ``tools/create_data.py`` (layout in
   it from ``images.CAM2``), ``lidar2cam`` (4x4), ``lidar2img``;
 * ``denorm``: float32 ``(4,)`` ground plane (unit normal, b < 0, d = camera height);
 * ``sample_idx``, ``frame_id``;
+* with ``camera_ground_points``: ``ground_points`` (N, 3) float32, the camera-frame
+  ground points of the frame's camera (:mod:`monogae.ground.camera_prior`; empty for a
+  camera the file does not hold), and ``camera_key``;
 * ``ann_info`` (training) / ``eval_ann_info`` (test mode) with ``gt_bboxes_3d``
   (``CameraInstance3DBoxes``, bottom-centre origin ``(0.5, 1.0, 0.5)``),
   ``gt_labels_3d``, ``gt_bboxes``, ``gt_bboxes_labels``, ``centers_2d``, ``depths``
@@ -15,14 +18,18 @@ Info files come from ``tools/create_data.py`` (layout in
 """
 from __future__ import annotations
 
+import logging
 import os.path as osp
-from typing import Callable, List, Union
+from typing import Callable, List, Optional, Union
 
 import numpy as np
 from mmdet3d.datasets import Det3DDataset
 from mmdet3d.registry import DATASETS
 from mmdet3d.structures import CameraInstance3DBoxes
 from mmengine.fileio import load
+from mmengine.logging import print_log
+
+from ..ground.camera_prior import camera_key, load_camera_ground_points
 
 from .converters.dair_v2x_i import CLASSES as DAIR_CLASSES
 from .converters.rope3d import CLASSES as ROPE3D_CLASSES
@@ -31,7 +38,16 @@ __all__ = ['RoadsideMono3DDataset', 'DairV2XIDataset', 'Rope3DDataset']
 
 
 class RoadsideMono3DDataset(Det3DDataset):
-    """Common base: camera boxes, one camera (``CAM2``), FOV image-based loading."""
+    """Common base: camera boxes, one camera (``CAM2``), FOV image-based loading.
+
+    Args (besides mmdet3d's ``Det3DDataset``):
+        camera_ground_points: file of the fixed cameras' ground points (written by
+            ``tools/create_data.py`` from the training split, next to the info files;
+            relative to ``data_root`` unless absolute).  Each frame then carries its
+            camera's points as ``ground_points`` (for ``GenerateCameraGroundPrior``);
+            frames of cameras the file does not hold get none (their prior is the
+            calibrated plane), counted and logged once.
+    """
 
     METAINFO = {'classes': ()}
 
@@ -45,7 +61,17 @@ class RoadsideMono3DDataset(Det3DDataset):
                  box_type_3d: str = 'Camera',
                  filter_empty_gt: bool = True,
                  test_mode: bool = False,
+                 camera_ground_points: Optional[str] = None,
                  **kwargs) -> None:
+        self.camera_ground_points = camera_ground_points
+        self._camera_points = None
+        if camera_ground_points is not None:
+            path = camera_ground_points
+            if not osp.isabs(path) and data_root:
+                path = osp.join(data_root, path)
+            self.camera_ground_points = path
+            self._camera_points = {k: v['points'] for k, v in
+                                   load_camera_ground_points(path).items()}
         if load_type != 'fov_image_based':
             raise ValueError(f"{type(self).__name__}: only load_type='fov_image_based' is "
                              f'supported (one camera per frame), got {load_type!r}')
@@ -85,6 +111,13 @@ class RoadsideMono3DDataset(Det3DDataset):
         data_list = []
         for raw in annotations['data_list']:
             data_list.append(self.parse_data_info(raw))
+        if self._camera_points is not None:
+            unknown = sum(d['camera_key'] not in self._camera_points for d in data_list)
+            if unknown:
+                print_log(f'{name}: {unknown} of {len(data_list)} frames of {self.ann_file} '
+                          f'are of cameras without ground points in '
+                          f'{self.camera_ground_points}: their camera ground prior is the '
+                          'calibrated plane', logger='current', level=logging.WARNING)
         return data_list
 
     def get_data_info(self, idx: int) -> dict:
@@ -97,6 +130,9 @@ class RoadsideMono3DDataset(Det3DDataset):
         info = super().get_data_info(idx)
         if 'info_sample_idx' in info:
             info['sample_idx'] = info['info_sample_idx']
+        if self._camera_points is not None:
+            info['ground_points'] = self._camera_points.get(
+                info['camera_key'], np.zeros((0, 3), np.float32)).copy()
         return info
 
     def _where(self, info: dict) -> str:
@@ -122,6 +158,8 @@ class RoadsideMono3DDataset(Det3DDataset):
         if denorm.shape != (4,) or not np.all(np.isfinite(denorm)):
             raise ValueError(f'{where}: "denorm" must be 4 finite numbers, got {info["denorm"]!r}')
         info['denorm'] = denorm
+        if self.camera_ground_points is not None:
+            info['camera_key'] = camera_key(cam['cam2img'], denorm)
         info.setdefault('instances', [])
         if 'sample_idx' in info:
             info['info_sample_idx'] = info['sample_idx']

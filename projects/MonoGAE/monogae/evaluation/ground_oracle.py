@@ -36,6 +36,7 @@ from typing import Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from ..ground import normalize_plane, refined_ground_map
+from ..ground.camera_prior import camera_key as _camera_key
 from .kitti_ap import KITTI_DIFFICULTIES
 
 __all__ = ['ground_depth_oracle', 'format_ground_oracle', 'camera_key',
@@ -45,11 +46,10 @@ _LEVELS = {lv.name: (lv.min_height, lv.max_occlusion, lv.max_truncation)
            for lv in KITTI_DIFFICULTIES}
 
 
-def camera_key(info: Mapping) -> tuple:
-    """Key of a fixed camera: intrinsics and calibrated plane, rounded."""
-    cam = np.asarray(info['images']['CAM2']['cam2img'], np.float64)[:3, :3]
-    plane = np.asarray(info['denorm'], np.float64)
-    return tuple(np.round(cam.ravel(), 3)) + tuple(np.round(plane, 4))
+def camera_key(info: Mapping) -> str:
+    """Key of a fixed camera of an info (:func:`monogae.ground.camera_prior.camera_key`:
+    intrinsics and calibrated plane, rounded)."""
+    return _camera_key(info['images']['CAM2']['cam2img'], info['denorm'])
 
 
 def _frame(info: Mapping, where: str):

@@ -2,7 +2,8 @@
 
 See ``plane`` (conventions, pose, ray casting, fitting), ``camera`` (projection-matrix
 helpers), ``ground_map`` (depth / equation / refined maps), ``boxes`` (boxes standing on
-the ground, the ground frame) and ``io`` (denorm files).
+the ground, the ground frame), ``camera_prior`` (a fixed camera's ground from its
+training annotations) and ``io`` (denorm files).
 """
 from .boxes import (camera_to_ground_boxes, camera_to_ground_points,
                     camera_to_ground_transform, ground_aligned_corners, ground_box_axes,
@@ -11,6 +12,8 @@ from .boxes import (camera_to_ground_boxes, camera_to_ground_points,
 from .camera import (apply_homography, as_cam2img, camera_center, flip_cam2img,
                      pad_cam2img, pixel_rays, project_points, rotation_homography,
                      scale_cam2img, to_opencv_pixels)
+from .camera_prior import (camera_ground_map, camera_ground_points, camera_key,
+                           load_camera_ground_points, save_camera_ground_points)
 from .ground_map import (ACCEPTED, REJECT_CAMERA_BELOW, REJECT_COLLINEAR,
                          REJECT_NORMAL_ANGLE, equation_map, grid_centers, grid_shape,
                          ground_depth_map, ground_triangles, rasterize_triangles,
@@ -27,7 +30,8 @@ __all__ = [
     'ground_to_camera_points', 'ground_yaw_to_ry', 'ry_to_ground_yaw',
     'apply_homography', 'as_cam2img', 'camera_center', 'flip_cam2img', 'pad_cam2img',
     'pixel_rays', 'project_points', 'rotation_homography', 'scale_cam2img',
-    'to_opencv_pixels', 'ACCEPTED', 'REJECT_CAMERA_BELOW', 'REJECT_COLLINEAR',
+    'to_opencv_pixels', 'camera_ground_map', 'camera_ground_points', 'camera_key',
+    'load_camera_ground_points', 'save_camera_ground_points', 'ACCEPTED', 'REJECT_CAMERA_BELOW', 'REJECT_COLLINEAR',
     'REJECT_NORMAL_ANGLE', 'equation_map', 'grid_centers', 'grid_shape',
     'ground_depth_map', 'ground_triangles', 'rasterize_triangles', 'refined_ground_map',
     'format_denorm', 'load_denorm', 'save_denorm', 'backproject_to_plane', 'fit_plane',

@@ -105,8 +105,12 @@ class MonoGAE(Base3DDetector):
             float32, the transformer, heads and losses stay in float32); None: fp32.
         ground_prior (str, optional): ``'denorm'`` predicts the plane map as a
             residual on the frame's calibrated plane (``metainfo['denorm']``, also
-            at test time: roadside cameras are calibrated); None starts from the
-            module's fixed offset.
+            at test time: roadside cameras are calibrated); ``'camera_map'`` on the
+            camera ground map of the input (``data_sample.ground_prior_map`` from
+            ``GenerateCameraGroundPrior``: the calibrated plane refined by the ground
+            points of the camera's training annotations, also at test time; see
+            :mod:`monogae.ground.camera_prior`); None starts from the module's fixed
+            offset.
     """
 
     def __init__(self,
@@ -167,16 +171,17 @@ class MonoGAE(Base3DDetector):
             raise ValueError('positional_encoding.num_feats * 2 must equal embed_dims')
         self.level_embed = nn.Parameter(torch.empty(num_feature_levels, self.embed_dims))
         normal_(self.level_embed)
-        if ground_prior not in (None, 'denorm'):
-            raise ValueError(f"ground_prior must be None or 'denorm', got {ground_prior!r}")
+        if ground_prior not in (None, 'denorm', 'camera_map'):
+            raise ValueError(f"ground_prior must be None, 'denorm' or 'camera_map', got "
+                             f'{ground_prior!r}')
         self.ground_prior = ground_prior
         if cnn_autocast not in (None, 'bf16'):
             raise ValueError(f"cnn_autocast must be None or 'bf16', got {cnn_autocast!r}")
         self.cnn_autocast = cnn_autocast
         if ground_prior is not None and (self.ground_module is None or
                                          self.ground_module.out_channels != 4):
-            raise ValueError("ground_prior='denorm' needs a ground module predicting "
-                             "plane maps (ground_repr 'refined' or 'equation')")
+            raise ValueError(f'ground_prior={ground_prior!r} needs a ground module '
+                             "predicting plane maps (ground_repr 'refined' or 'equation')")
         self.proposal_head = None
         if proposal_head is not None:
             proposal_head = dict(copy.deepcopy(proposal_head))
@@ -339,9 +344,12 @@ class MonoGAE(Base3DDetector):
     def ground_prior_planes(self, batch_data_samples: Optional[List],
                             like: Tensor) -> Optional[Tensor]:
         """(B, 4) unit-normal calibrated planes of the network inputs (``denorm``) when
-        ``ground_prior='denorm'``, else None."""
+        ``ground_prior='denorm'``, (B, 4, Hg, Wg) camera ground maps when
+        ``'camera_map'``, else None."""
         if self.ground_prior is None:
             return None
+        if self.ground_prior == 'camera_map':
+            return self._camera_prior_maps(batch_data_samples, like)
         if batch_data_samples is None:
             raise ValueError("MonoGAE(ground_prior='denorm') needs the data samples' "
                              "metainfo['denorm']")
@@ -365,6 +373,28 @@ class MonoGAE(Base3DDetector):
                                           device=like.device).reshape(4))
         planes = torch.stack(planes)
         return planes / planes[:, :3].norm(dim=1, keepdim=True).clamp(min=1e-6)
+
+    def _camera_prior_maps(self, batch_data_samples: Optional[List], like: Tensor
+                           ) -> Tensor:
+        if batch_data_samples is None:
+            raise ValueError("MonoGAE(ground_prior='camera_map') needs the data samples' "
+                             'ground_prior_map')
+        maps = []
+        for ds in batch_data_samples:
+            m = ds.get('ground_prior_map', None)
+            if m is None:
+                raise KeyError(f"sample {ds.metainfo.get('sample_idx', '?')}: "
+                               "ground_prior='camera_map' needs data_sample.ground_prior_map "
+                               '(GenerateCameraGroundPrior in the pipeline, after the '
+                               'augmentations)')
+            maps.append(m)
+        shapes = {tuple(m.shape) for m in maps}
+        if len(shapes) > 1:  # frames of different sizes: pad to the largest grid
+            h = max(m.shape[1] for m in maps)
+            w = max(m.shape[2] for m in maps)
+            maps = [F.pad(m[None], (0, w - m.shape[2], 0, h - m.shape[1]),
+                          mode='replicate')[0] for m in maps]
+        return torch.stack(maps).to(device=like.device, dtype=like.dtype)
 
     def forward_ground(self, mlvl_feats: Tuple[Tensor, ...],
                        mask: Optional[Tensor] = None,

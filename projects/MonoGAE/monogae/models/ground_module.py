@@ -170,8 +170,10 @@ class GroundFeatureModule(BaseModule):
             mlvl_feats: neck outputs, each (B, C_in, H_l, W_l).
             mask: (B, Hg, Wg) bool padding mask of the fuse level (True = padding) or None.
             prior: (B, C) per-frame prior of the map (e.g. the calibrated plane
-                ``denorm`` for the plane representations): the map is then
-                ``prior + raw * map_scale`` (a residual on the calibration) instead of
+                ``denorm`` for the plane representations), or (B, C, h, w) per cell
+                (the camera ground map; ``h, w`` at most the grid's, a smaller frame's
+                map is padded with its edge cells): the map is then
+                ``prior + raw * map_scale`` (a residual on the prior) instead of
                 ``map_offset + raw * map_scale``.
 
         Returns dict:
@@ -195,7 +197,16 @@ class GroundFeatureModule(BaseModule):
         ground_map = None
         if self.with_ground_predictor:
             raw = self.pred_out(self.predictor(feat))
-            if prior is not None:
+            if prior is not None and prior.dim() == 4:
+                ph, pw = prior.shape[-2:]
+                if prior.shape[:2] != (b, self.out_channels) or ph > h or pw > w:
+                    raise ValueError(f'GroundFeatureModule: a prior map must be ({b}, '
+                                     f'{self.out_channels}, <= {h}, <= {w}), got '
+                                     f'{tuple(prior.shape)}')
+                # a frame smaller than the batch grid: its edge cells carry on
+                offset = F.pad(prior.to(raw.dtype), (0, w - pw, 0, h - ph), mode='replicate') \
+                    if (ph, pw) != (h, w) else prior.to(raw.dtype)
+            elif prior is not None:
                 if prior.shape != (b, self.out_channels):
                     raise ValueError(f'GroundFeatureModule: prior must be ({b}, '
                                      f'{self.out_channels}), got {tuple(prior.shape)}')

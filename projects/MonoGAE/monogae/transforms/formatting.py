@@ -19,7 +19,7 @@ MONOGAE_META_KEYS = _BASE_META_KEYS + ('denorm', 'flip_direction', 'cam_perturba
                                        'perturb_roll', 'perturb_pitch', 'homography_matrix')
 DEFAULT_KEYS = ('img', 'gt_bboxes', 'gt_bboxes_labels', 'gt_bboxes_3d', 'gt_labels_3d',
                 'centers_2d', 'depths')
-_GROUND_KEYS = ('gt_ground_map', 'gt_ground_mask')
+_GROUND_KEYS = ('gt_ground_map', 'gt_ground_mask', 'ground_prior_map')
 
 
 @TRANSFORMS.register_module()
@@ -30,7 +30,10 @@ class PackMonoGAEInputs(Pack3DDetInputs):
 
     * ``gt_ground_map`` (Hg, Wg, C) -> ``data_sample.gt_ground_map`` (C, Hg, Wg)
       float32 tensor;
-    * ``gt_ground_mask`` (Hg, Wg) -> ``data_sample.gt_ground_mask`` (Hg, Wg) bool tensor.
+    * ``gt_ground_mask`` (Hg, Wg) -> ``data_sample.gt_ground_mask`` (Hg, Wg) bool tensor;
+    * ``ground_prior_map`` (Hg, Wg, 4) (``GenerateCameraGroundPrior``) ->
+      ``data_sample.ground_prior_map`` (4, Hg, Wg) float32 tensor (an input, also at
+      test time).
 
     Default ``meta_keys`` = mmdet3d's defaults plus ``denorm``, ``flip_direction``,
     ``cam_perturbation``, ``perturb_roll``, ``perturb_pitch`` and
@@ -55,6 +58,14 @@ class PackMonoGAEInputs(Pack3DDetInputs):
                                  f'shape {gmap.shape}')
             sample.gt_ground_map = torch.from_numpy(
                 np.ascontiguousarray(gmap.transpose(2, 0, 1), dtype=np.float32))
+        prior = results.get('ground_prior_map')
+        if prior is not None:
+            prior = np.asarray(prior)
+            if prior.ndim != 3 or prior.shape[2] != 4:
+                raise ValueError(f"results['ground_prior_map']: expected (Hg, Wg, 4), got "
+                                 f'shape {prior.shape}')
+            sample.ground_prior_map = torch.from_numpy(
+                np.ascontiguousarray(prior.transpose(2, 0, 1), dtype=np.float32))
         gmask = results.get('gt_ground_mask')
         if gmask is not None:
             gmask = np.asarray(gmask)

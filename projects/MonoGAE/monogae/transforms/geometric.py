@@ -66,7 +66,8 @@ class RandomFlipMono3D(RandomFlip3D):
     Flips (for an image of width W) the image and 2D boxes (mmdet), ``centers_2d``
     (u -> W - u), ``gt_bboxes_3d`` (x -> -x, yaw -> pi - yaw wrapped to [-pi, pi)),
     ``cam2img`` (``P' = F P D``, see :func:`monogae.ground.flip_cam2img`:
-    cx -> W - cx, ``P[0, 3] -> W P[2, 3] - P[0, 3]``) and ``denorm`` (a -> -a).
+    cx -> W - cx, ``P[0, 3] -> W P[2, 3] - P[0, 3]``), ``denorm`` (a -> -a) and the
+    camera's ``ground_points`` (x -> -x).
     mmdet3d's ``RandomFlip3D`` only updates cx, and only when ``centers_2d`` exists;
     this subclass fixes both and also works without 3D annotations (test time).
     Sets ``flip`` and ``flip_direction`` ('horizontal' or None).  A preset
@@ -103,6 +104,10 @@ class RandomFlipMono3D(RandomFlip3D):
             plane = get_plane(input_dict).copy()
             plane[0] = -plane[0]
             input_dict['denorm'] = plane.astype(np.float32)
+        if input_dict.get('ground_points') is not None:
+            pts = np.array(input_dict['ground_points'], dtype=np.float32).reshape(-1, 3)
+            pts[:, 0] = -pts[:, 0]
+            input_dict['ground_points'] = pts
 
 
 def rotate_boxes_upright(boxes: np.ndarray, rotation: np.ndarray,
@@ -166,7 +171,8 @@ class ExtrinsicPerturbation(BaseTransform):
     :func:`rotate_boxes_upright`), ``centers_2d``/``depths`` (recomputed from the new
     boxes: projected gravity centre and its z; without boxes ``centers_2d`` are
     warped by H), ``gt_bboxes`` (bounds of the warped corners, clipped; boxes are not
-    dropped) and ``homography_matrix``.  ``cam2img`` is unchanged.
+    dropped), the camera's ``ground_points`` (``p -> R (p - C) + C``) and
+    ``homography_matrix``.  ``cam2img`` is unchanged.
     Adds ``cam_perturbation`` (4x4, new camera frame from old, so predictions can be
     mapped back to the original frame with its inverse), ``perturb_roll`` and
     ``perturb_pitch`` (degrees).  ``eval_ann_info`` is not modified.
@@ -258,6 +264,9 @@ class ExtrinsicPerturbation(BaseTransform):
 
         if results.get('denorm') is not None:
             results['denorm'] = transform_plane(get_plane(results), rot, trans).astype(np.float32)
+        if results.get('ground_points') is not None:
+            pts = np.asarray(results['ground_points'], np.float64).reshape(-1, 3)
+            results['ground_points'] = (pts @ rot.T + trans).astype(np.float32)
 
         boxes = results.get('gt_bboxes_3d')
         has_boxes = boxes is not None and len(boxes) > 0

@@ -130,3 +130,59 @@ class GenerateGroundPlaneMap(BaseTransform):
                 f'max_normal_angle={self.max_normal_angle}, collinear_tol={self.collinear_tol}, '
                 f'min_depth={self.min_depth}, rasterizer={self.rasterizer!r}, '
                 f'refined_cells_only={self.refined_cells_only})')
+
+
+@TRANSFORMS.register_module()
+class GenerateCameraGroundPrior(BaseTransform):
+    """The camera ground map of the network input: the prior of the plane map.
+
+    Required keys: ``denorm``, ``cam2img`` and the input size (as
+    :class:`GenerateGroundPlaneMap`), after every geometric augmentation; and
+    ``ground_points`` ((N, 3) camera-frame ground points of the frame's camera, put
+    there by the dataset's ``camera_ground_points`` option and moved by the
+    augmentations; see :mod:`monogae.ground.camera_prior`).  Without ``ground_points``
+    (a dataset without that option) the transform raises; with none (a camera the file
+    does not hold) the prior is the calibrated plane.
+
+    Added key: ``ground_prior_map`` float32 (Hg, Wg, 4) (packed as
+    ``data_sample.ground_prior_map`` (4, Hg, Wg); ``MonoGAE(ground_prior='camera_map')``
+    predicts the plane map as a residual on it).  ``self.totals`` counts the frames and
+    those whose prior stayed the calibrated plane.
+
+    Args:
+        stride: grid stride in input pixels (the ground module's, as the targets').
+        max_normal_angle, collinear_tol, min_depth: triangle checks of
+            :func:`monogae.ground.refined_ground_map`.
+    """
+
+    def __init__(self, stride: int = 16, max_normal_angle: float = 15.0,
+                 collinear_tol: float = 0.01, min_depth: float = 0.1) -> None:
+        if int(stride) != stride or stride <= 0:
+            raise ValueError(f'stride: must be a positive integer, got {stride!r}')
+        self.stride = int(stride)
+        self.max_normal_angle = float(max_normal_angle)
+        self.collinear_tol = float(collinear_tol)
+        self.min_depth = float(min_depth)
+        self.totals = Counter()
+
+    def transform(self, results: dict) -> dict:
+        if 'ground_points' not in results:
+            raise KeyError(f"{field_name(results, 'ground_points')} is missing: "
+                           'GenerateCameraGroundPrior needs the dataset option '
+                           'camera_ground_points (the file tools/create_data.py writes)')
+        from ..ground.camera_prior import camera_ground_map
+        pts = np.asarray(results['ground_points'], np.float64).reshape(-1, 3)
+        gmap, refined = camera_ground_map(
+            get_cam2img(results), get_plane(results), pts, input_hw(results), self.stride,
+            max_normal_angle=self.max_normal_angle, collinear_tol=self.collinear_tol,
+            min_depth=self.min_depth)
+        self.totals['frames'] += 1
+        if not refined.any():
+            self.totals['calibrated_plane_only'] += 1
+        results['ground_prior_map'] = np.ascontiguousarray(gmap, dtype=np.float32)
+        return results
+
+    def __repr__(self) -> str:
+        return (f'{self.__class__.__name__}(stride={self.stride}, '
+                f'max_normal_angle={self.max_normal_angle}, '
+                f'collinear_tol={self.collinear_tol}, min_depth={self.min_depth})')

@@ -352,6 +352,19 @@ class Summary:
             json.dump(self.as_dict(), f, indent=1, sort_keys=False, default=float)
 
 
+def write_camera_ground_points(data_list: Sequence[dict], path: str, source: str = '',
+                               bev_cell: float = 1.0, log=print) -> None:
+    """Per fixed camera, the ground points of the frames ``data_list`` (a training
+    split; :func:`monogae.ground.camera_prior.camera_ground_points`), written to
+    ``path``."""
+    from ...ground.camera_prior import camera_ground_points, save_camera_ground_points
+    table = camera_ground_points(data_list, bev_cell=bev_cell)
+    save_camera_ground_points(path, table, meta=dict(source=source, bev_cell=bev_cell,
+                                                     frames=len(data_list)))
+    n_pts = sum(len(v['points']) for v in table.values())
+    log(f'[create_data] wrote {path} ({len(table)} cameras, {n_pts} ground points)')
+
+
 def finish_conversion(results: List[FrameResult], summary: Summary, t0: float, out: str,
                       file_prefix: str, listed: Mapping[str, int], classes: Sequence[str],
                       dataset: str, version: str, extra_meta: Optional[dict],
@@ -359,7 +372,9 @@ def finish_conversion(results: List[FrameResult], summary: Summary, t0: float, o
     """The end of a conversion, shared by the converters: the ground residuals of the
     labelled frames, the elapsed time (since ``t0``), one ``{file_prefix}_infos_{split}.pkl``
     and one summary row per split of ``listed`` (split -> number of listed frames, in
-    order), then ``{file_prefix}_convert_summary.json`` and the printed table."""
+    order), ``{file_prefix}_camera_ground_points.pkl`` from the training split (the
+    cameras' ground points, :mod:`monogae.ground.camera_prior`), then
+    ``{file_prefix}_convert_summary.json`` and the printed table."""
     for r in results:
         if r.info is not None and r.labelled and len(r.bottoms):
             summary.residuals.extend(point_plane_height(r.bottoms, r.info['denorm']).tolist())
@@ -373,6 +388,9 @@ def finish_conversion(results: List[FrameResult], summary: Summary, t0: float, o
         path = osp.join(out, f'{file_prefix}_infos_{split}.pkl')
         write_info_file(path, data_list, classes, dataset, version, split, extra_meta)
         log(f'[create_data] wrote {path} ({len(data_list)} frames)')
+        if split == 'train' and data_list:
+            write_camera_ground_points(data_list, osp.join(
+                out, f'{file_prefix}_camera_ground_points.pkl'), source=path, log=log)
     summary.write(osp.join(out, f'{file_prefix}_convert_summary.json'))
     log(summary.format())
     return summary

@@ -1,0 +1,262 @@
+"""The camera ground prior: a fixed camera's ground from its training annotations
+(monogae.ground.camera_prior), its transforms, the dataset option and the detector's
+``ground_prior='camera_map'``."""
+import copy
+import os.path as osp
+import pickle
+
+import mmengine
+import numpy as np
+import pytest
+import torch
+from mmengine.registry import DefaultScope
+
+from monogae.ground import (backproject_to_plane, grid_centers, point_plane_height,
+                            pose_to_plane)
+from monogae.ground.camera_prior import (camera_ground_map, camera_ground_points,
+                                         camera_key, load_camera_ground_points,
+                                         save_camera_ground_points)
+from monogae.transforms import (ExtrinsicPerturbation, GenerateCameraGroundPrior,
+                                PackMonoGAEInputs, RandomFlipMono3D, make_results)
+
+
+@pytest.fixture(autouse=True)
+def _mmdet3d_scope():
+    with DefaultScope.overwrite_default_scope('mmdet3d'):
+        yield
+
+
+CAM = np.array([[600.0, 0.0, 480.0, 0.0], [0.0, 600.0, 270.0, 0.0], [0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0]])
+HW = (540, 960)
+
+
+def _bumpy_ground(n, seed=0):
+    """Points of a non-flat ground seen by a pitched, rolled camera: the plane G
+    (height 6 m, pitch 14 deg, roll 2 deg) plus 0.4 m sin(z / 9) along its normal."""
+    plane = pose_to_plane(6.0, np.deg2rad(14.0), np.deg2rad(2.0))
+    rng = np.random.default_rng(seed)
+    uv = np.stack([rng.uniform(0, HW[1], n), rng.uniform(HW[0] * 0.35, HW[0], n)], 1)
+    pts = backproject_to_plane(uv, CAM, plane)[0]
+    pts = pts[(pts[:, 2] > 8) & (pts[:, 2] < 120)]
+    return plane, _lift(pts, plane)
+
+
+def _lift(pts, plane):
+    # along the unit normal (b < 0: it points up in the y-down camera frame)
+    return pts + (0.4 * np.sin(pts[:, 2] / 9.0))[:, None] * plane[None, :3]
+
+
+def _infos(plane, points, per_frame=10, cam=CAM):
+    out = []
+    for k in range(0, len(points), per_frame):
+        out.append(dict(sample_idx=k, images=dict(CAM2=dict(cam2img=cam.tolist())),
+                        denorm=plane.tolist(),
+                        instances=[dict(bbox_3d=[*p, 4.0, 1.5, 1.8, 0.0])
+                                   for p in points[k:k + per_frame]]))
+    return out
+
+
+def test_camera_key_groups_frames_of_one_camera():
+    plane = pose_to_plane(6.0, np.deg2rad(12.0), 0.0)
+    k = camera_key(CAM, plane)
+    assert camera_key(CAM[:3, :3] + 1e-7, plane * 3.0) == k  # scale, 3x3 and rounding
+    assert camera_key(CAM, plane * [-1e-9 + 1, 1, 1, 1]) == k
+    assert camera_key(CAM, pose_to_plane(6.0, np.deg2rad(12.5), 0.0)) != k
+    cam2 = CAM.copy()
+    cam2[0, 2] += 1.0
+    assert camera_key(cam2, plane) != k
+    with pytest.raises(ValueError, match='plane'):
+        camera_key(CAM, [0, 0, 0, 1])
+
+
+def test_camera_map_recovers_a_bumpy_ground_better_than_the_plane():
+    plane, pts = _bumpy_ground(3000)
+    table = camera_ground_points(_infos(plane, pts), bev_cell=1.0)
+    (key, entry), = table.items()
+    assert key == camera_key(CAM, plane) and entry['frames'] == -(-len(pts) // 10)
+    assert entry['objects'] == len(pts) and 0 < len(entry['points']) < len(pts)
+    gmap, refined = camera_ground_map(CAM, plane, entry['points'], HW, stride=16)
+    assert refined.mean() > 0.4 and (gmap[..., 1] < 0).all()
+    np.testing.assert_allclose(np.linalg.norm(gmap[..., :3], axis=-1), 1.0, atol=1e-5)
+    # the depth of each refined cell's ray on its map plane against the true surface
+    uv = grid_centers(HW, 16)[refined]
+    on_g = backproject_to_plane(uv, CAM, plane)[0]
+    on_map = backproject_to_plane(uv, CAM, gmap[refined].astype(np.float64))[0]
+    true = on_g.copy()
+    for _ in range(30):  # fixed point of the ray on the bumpy surface n.p + d = bump(z)
+        shifted = plane[None] - np.outer(0.4 * np.sin(true[:, 2] / 9.0), [0, 0, 0, 1])
+        true = backproject_to_plane(uv, CAM, shifted)[0]
+    err_map = np.median(np.abs(on_map[:, 2] - true[:, 2]))
+    err_g = np.median(np.abs(on_g[:, 2] - true[:, 2]))
+    assert err_map < 0.25 * err_g, (err_map, err_g)
+
+
+def test_no_points_give_the_calibrated_plane():
+    plane = pose_to_plane(6.0, np.deg2rad(12.0), 0.0)
+    gmap, refined = camera_ground_map(CAM, plane, np.zeros((0, 3)), HW, stride=16)
+    assert not refined.any()
+    np.testing.assert_allclose(gmap, np.broadcast_to(plane, gmap.shape), atol=1e-6)
+
+
+def test_file_round_trip_and_bad_files(tmp_path):
+    plane, pts = _bumpy_ground(200)
+    table = camera_ground_points(_infos(plane, pts), bev_cell=0.0)
+    path = str(tmp_path / 'cams.pkl')
+    save_camera_ground_points(path, table, meta=dict(source='x'))
+    back = load_camera_ground_points(path)
+    (k, v), = back.items()
+    np.testing.assert_allclose(v['points'], pts, atol=1e-4)  # bev_cell 0 keeps all
+    with pytest.raises(FileNotFoundError, match='missing.pkl'):
+        load_camera_ground_points(str(tmp_path / 'missing.pkl'))
+    bad = tmp_path / 'bad.pkl'
+    bad.write_bytes(b'\x80\x04garbage')
+    with pytest.raises(ValueError, match='bad.pkl'):
+        load_camera_ground_points(str(bad))
+    other = tmp_path / 'other.pkl'
+    other.write_bytes(pickle.dumps(dict(data_list=[])))
+    with pytest.raises(ValueError, match='not a camera ground points file'):
+        load_camera_ground_points(str(other))
+    data = pickle.loads(open(path, 'rb').read())
+    data['cameras'][k]['points'][0, 1] = np.nan
+    nan = tmp_path / 'nan.pkl'
+    nan.write_bytes(pickle.dumps(data))
+    with pytest.raises(ValueError, match='non-finite'):
+        load_camera_ground_points(str(nan))
+
+
+def test_nan_boxes_are_skipped_and_counted(caplog):
+    plane, pts = _bumpy_ground(50)
+    infos = _infos(plane, pts)
+    infos[0]['instances'][0]['bbox_3d'][0] = float('nan')
+    table = camera_ground_points(infos, bev_cell=0.0, logger=None)
+    assert next(iter(table.values()))['objects'] == len(pts) - 1
+
+
+def _results_with_points(seed=4):
+    r = make_results(30, seed=seed, bump=0.3)
+    # the camera's points: this frame's bottom centres and a second frame's
+    other = make_results(30, seed=seed + 1, bump=0.3)
+    pts = np.concatenate([r['gt_bboxes_3d'].bottom_center.numpy(),
+                          other['gt_bboxes_3d'].bottom_center.numpy()])
+    r['ground_points'] = pts.astype(np.float32)
+    return r
+
+
+def test_flipped_frame_prior_equals_flipped_prior():
+    r = _results_with_points()
+    gen = GenerateCameraGroundPrior(stride=16)
+    m = gen(copy.deepcopy(r))['ground_prior_map']
+    f = gen(RandomFlipMono3D(flip_ratio=1.0)(copy.deepcopy(r)))['ground_prior_map']
+    assert (m != r['denorm']).any(axis=-1).mean() > 0.2  # refined somewhere
+    np.testing.assert_allclose(f, m[:, ::-1] * np.array([-1, 1, 1, 1], np.float32), atol=1e-5)
+    assert gen.totals['frames'] == 2 and gen.totals['calibrated_plane_only'] == 0
+
+
+def test_perturbation_moves_the_points_with_the_camera():
+    r = _results_with_points()
+    h0 = point_plane_height(r['ground_points'].astype(np.float64), r['denorm'])
+    p = ExtrinsicPerturbation(roll_std=2.0, pitch_std=2.0, seed=3)(copy.deepcopy(r))
+    assert not np.allclose(p['ground_points'], r['ground_points'], atol=1e-3)
+    np.testing.assert_allclose(
+        point_plane_height(p['ground_points'].astype(np.float64), p['denorm']), h0, atol=1e-4)
+
+
+def test_prior_is_packed_and_missing_points_are_named():
+    r = _results_with_points()
+    r = GenerateCameraGroundPrior(stride=16)(r)
+    sample = PackMonoGAEInputs(keys=['img'])(r)['data_samples']
+    assert tuple(sample.ground_prior_map.shape) == (4, 32, 58)
+    torch.testing.assert_close(sample.ground_prior_map,
+                               torch.from_numpy(r['ground_prior_map']).permute(2, 0, 1))
+    with pytest.raises(KeyError, match='camera_ground_points'):
+        GenerateCameraGroundPrior()(make_results(3, seed=1))
+
+
+def test_converter_writes_the_training_cameras_and_the_dataset_attaches_them(tmp_path):
+    from mmengine.registry import init_default_scope
+
+    from monogae.datasets import DairV2XIDataset
+    from monogae.datasets.converters import convert_dair_v2x_i
+    from monogae.datasets.synthetic import make_synthetic
+    init_default_scope('mmdet3d')
+    raw, out = str(tmp_path / 'raw'), str(tmp_path / 'data')
+    make_synthetic('dair-v2x-i', raw, frames=6, seed=21, val_frames=2, sites=2,
+                   verbose=False)
+    convert_dair_v2x_i(raw, out, split_file=osp.join(raw, 'split.json'), workers=1,
+                       log=lambda *a, **k: None)
+    path = osp.join(out, 'dair_v2x_i_camera_ground_points.pkl')
+    cams = load_camera_ground_points(path)
+    train = mmengine.load(osp.join(out, 'dair_v2x_i_infos_train.pkl'))['data_list']
+    n_train = sum(len(i['instances']) for i in train)
+    assert sum(v['objects'] for v in cams.values()) == n_train  # training labels only
+    assert sum(v['frames'] for v in cams.values()) == len(train)
+    load = [dict(type='LoadImageFromFileMono3D'),
+            dict(type='GenerateCameraGroundPrior', stride=16),
+            dict(type='PackMonoGAEInputs', keys=['img'])]
+    ds = DairV2XIDataset(data_root=out, ann_file='dair_v2x_i_infos_val.pkl', pipeline=load,
+                         test_mode=True, camera_ground_points='dair_v2x_i_camera_ground_points.pkl')
+    for i in range(len(ds)):
+        info = ds.get_data_info(i)
+        assert info['camera_key'] in cams
+        np.testing.assert_array_equal(info['ground_points'], cams[info['camera_key']]['points'])
+        assert ds[i]['data_samples'].ground_prior_map.shape == (4, 17, 30)
+    # a camera the file does not hold: no points, the prior is the calibrated plane
+    save_camera_ground_points(str(tmp_path / 'none.pkl'), {})
+    ds2 = DairV2XIDataset(data_root=out, ann_file='dair_v2x_i_infos_val.pkl', pipeline=load,
+                          test_mode=True, camera_ground_points=str(tmp_path / 'none.pkl'))
+    assert ds2.get_data_info(0)['ground_points'].shape == (0, 3)
+    prior = ds2[0]['data_samples'].ground_prior_map
+    den = torch.as_tensor(ds2.get_data_info(0)['denorm'])
+    torch.testing.assert_close(prior, (den / den[:3].norm())[:, None, None].expand_as(prior))
+
+
+@pytest.mark.usefixtures('one_thread')
+def test_detector_predicts_a_residual_on_the_camera_map_and_trains():
+    from mmdet3d.registry import MODELS
+    from mmengine import Config
+
+    from monogae.models.testing import make_fake_batch
+    root = osp.dirname(osp.dirname(osp.abspath(__file__)))
+    cfg = copy.deepcopy(Config.fromfile(
+        osp.join(root, 'configs', '_base_', 'models', 'monogae_r18_small.py')).model)
+    cfg.num_queries = 10
+    cfg.ground_prior = 'camera_map'
+    torch.manual_seed(0)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    batch = make_fake_batch(2, (64, 128), num_objects=(2, 1), seed=0)
+    # per-cell priors: two different planes, left and right half of the first frame
+    left = torch.tensor([0.0, -0.98, -0.2, 6.0])
+    right = torch.tensor([0.1, -0.97, -0.22, 6.5])
+    left[:3] /= left[:3].norm()
+    right[:3] /= right[:3].norm()
+    prior0 = left[:, None, None].repeat(1, 4, 8)
+    prior0[:, :, 4:] = right[:, None, None]
+    prior1 = right[:, None, None].repeat(1, 4, 8)
+    batch['data_samples'][0].ground_prior_map = prior0
+    batch['data_samples'][1].ground_prior_map = prior1
+    model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    with torch.no_grad():
+        feats = model.extract_feat(data['inputs'])
+        prior = model.ground_prior_planes(data['data_samples'], feats[0])
+        gmap = model.forward_ground(feats, prior=prior)['ground_map']
+        zero = model.forward_ground(feats, prior=torch.zeros_like(prior))['ground_map']
+    assert gmap.shape == (2, 4, 4, 8)
+    # the prediction is the prior plus a residual that does not depend on it
+    torch.testing.assert_close(gmap - zero, torch.stack([prior0, prior1]))
+    # a fresh predictor starts at the prior
+    assert torch.allclose(gmap[0, :, :, :4].mean((1, 2)), left, atol=0.05)
+    assert torch.allclose(gmap[0, :, :, 4:].mean((1, 2)), right, atol=0.05)
+    # a frame smaller than the grid: its edge cells carry on
+    small = model.ground_module(feats, prior=prior[:, :, :3, :7])['ground_map']
+    torch.testing.assert_close(small - zero, prior[:, :, [0, 1, 2, 2]][..., [0, 1, 2, 3, 4, 5, 6, 6]])
+    model.train()
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    assert torch.isfinite(sum(v for k, v in losses.items() if 'loss' in k))
+    del batch['data_samples'][1].ground_prior_map
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    with pytest.raises(KeyError, match='GenerateCameraGroundPrior'):
+        model.loss(data['inputs'], data['data_samples'])
