@@ -218,3 +218,45 @@ def test_infer_tool_ground_frame(tiny, tmp_path):
     kitti = read_kitti_dir(str(out / 'kitti'), ['000007'], with_score=True)['000007']
     assert len(kitti['name']) == len(js['scores'])
     assert (out / 'vis' / '000007_boxes.png').exists() and res['frame'] == 'ground'
+
+
+def test_inferencer_with_the_camera_ground_prior(tiny, tmp_path):
+    """ground_prior='camera_map': the camera's points come from the training data's
+    file; the plane map starts at the camera map, not at the calibrated plane."""
+    import monogae  # noqa: F401
+    from mmdet3d.registry import MODELS
+    from mmengine.runner import save_checkpoint
+
+    from monogae.apis import InferenceError, MonoGAEInferencer
+    from monogae.apis.calib import read_cam2img, read_denorm
+    from monogae.ground import backproject_to_plane
+    from monogae.ground.camera_prior import camera_key, save_camera_ground_points
+    d, cfg_path, _ = tiny
+    cfg = Config.fromfile(cfg_path)
+    pipe = cfg.test_dataloader.dataset.pipeline
+    pipe.insert(len(pipe) - 1, dict(type='GenerateCameraGroundPrior', stride=16))
+    cfg.model.ground_prior = 'camera_map'
+    path = str(tmp_path / 'cfg.py')
+    cfg.dump(path)
+    torch.manual_seed(0)
+    ckpt = str(tmp_path / 'model.pth')
+    save_checkpoint({'state_dict': MODELS.build(cfg.model).state_dict(), 'meta': {}}, ckpt)
+    cam, den = read_cam2img(str(d / 'calib.txt')), read_denorm(str(d / 'denorm.txt'))
+    rng = np.random.default_rng(0)
+    uv = np.stack([rng.uniform(0, 480, 400), rng.uniform(150, 270, 400)], 1)
+    pts = backproject_to_plane(uv, cam, den)[0]
+    pts = pts - 0.5 * den[None, :3]  # the camera's ground lies 0.5 m below G
+    save_camera_ground_points(str(tmp_path / 'cams.pkl'), {camera_key(cam, den): dict(
+        points=pts, cam2img=cam, denorm=den, frames=1, objects=len(pts))})
+    img = np.random.RandomState(0).randint(0, 255, (270, 480, 3), np.uint8)
+    kw = dict(cam2img=str(d / 'calib.txt'), denorm=str(d / 'denorm.txt'), score_thr=0.0)
+    inf = MonoGAEInferencer(path, ckpt, camera_ground_points=str(tmp_path / 'cams.pkl'), **kw)
+    prepared = inf._prepare(img, 0, 'img')['data_samples'].ground_prior_map
+    lower = prepared[3].max()  # cells inside the triangles carry the lowered ground
+    assert float(lower) == pytest.approx(float(den[3]) + 0.5, abs=0.02)
+    assert len(inf(img)[0]['scores']) > 0
+    # without the file the pipeline says what is missing
+    with pytest.raises(Exception, match='camera_ground_points'):
+        MonoGAEInferencer(path, ckpt, **kw)(img)
+    with pytest.raises(InferenceError, match='missing.pkl'):
+        MonoGAEInferencer(path, ckpt, camera_ground_points=str(tmp_path / 'missing.pkl'), **kw)

@@ -50,6 +50,9 @@ def parse_args(argv=None):
     p.add_argument('input', help='image, folder of images or video')
     p.add_argument('--calib', required=True, help='camera calibration file')
     p.add_argument('--denorm', default=None, help='ground plane file')
+    p.add_argument('--camera-ground-points', default=None,
+                   help="the training data's camera ground points file (models with "
+                        "ground_prior='camera_map'; needs --denorm)")
     p.add_argument('--config', required=True)
     p.add_argument('--checkpoint', required=True)
     p.add_argument('--out', required=True, help='output folder')
@@ -117,7 +120,8 @@ def main(argv=None):
         inf = MonoGAEInferencer(args.config, args.checkpoint, cam2img=args.calib,
                                 denorm=args.denorm, device=args.device,
                                 score_thr=args.score_thr, optimize=not args.no_optimize,
-                                amp=args.amp, frame=args.frame)
+                                amp=args.amp, frame=args.frame,
+                                camera_ground_points=args.camera_ground_points)
     except (CalibrationError, InferenceError) as e:
         raise SystemExit(f'[infer] {e}')
     os.makedirs(osp.join(args.out, 'kitti'), exist_ok=True)

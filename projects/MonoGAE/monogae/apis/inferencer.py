@@ -78,10 +78,17 @@ class MonoGAEInferencer:
         frame (str): 'camera' (default) or 'ground': also return the boxes in the
             ground frame of ``denorm`` (``bboxes_3d_ground``, see :meth:`__call__`);
             'ground' needs ``denorm``.
+        camera_ground_points (str, optional): the cameras' ground points file of the
+            training data (``{dataset}_camera_ground_points.pkl``, written by
+            ``tools/create_data.py``), for models with ``ground_prior='camera_map'``:
+            the points of this camera (found by ``cam2img`` and ``denorm``) give the
+            prior of the plane map; a camera the file does not hold starts from the
+            calibrated plane (warned once).
     """
 
     def __init__(self, config, checkpoint, cam2img, denorm=None, device='cpu',
-                 score_thr=0.2, optimize=True, amp=False, frame='camera'):
+                 score_thr=0.2, optimize=True, amp=False, frame='camera',
+                 camera_ground_points=None):
         if frame not in FRAMES:
             raise InferenceError(f'frame: must be one of {FRAMES}, got {frame!r}')
         if frame == 'ground' and denorm is None:
@@ -133,6 +140,26 @@ class MonoGAEInferencer:
                 self.camera_to_ground = np.asarray(camera_to_ground_transform(self.denorm))
             except ValueError as e:
                 raise CalibrationError(f'denorm: {e}') from None
+        self.ground_points = None
+        if camera_ground_points is not None:
+            if self.denorm is None:
+                raise InferenceError('camera_ground_points needs the ground plane (denorm)')
+            from monogae.ground.camera_prior import camera_key, load_camera_ground_points
+            try:
+                cams = load_camera_ground_points(camera_ground_points)
+            except (FileNotFoundError, ValueError) as e:
+                raise InferenceError(str(e)) from None
+            key = camera_key(self.cam2img, self.denorm)
+            if key in cams:
+                self.ground_points = np.asarray(cams[key]['points'], np.float32)
+            else:
+                import logging
+
+                from mmengine.logging import print_log
+                print_log(f'MonoGAEInferencer: {camera_ground_points} has no ground points '
+                          f'of this camera ({key}): its prior is the calibrated plane',
+                          logger='current', level=logging.WARNING)
+                self.ground_points = np.zeros((0, 3), np.float32)
         self.score_thr = score_thr
         pipeline = copy.deepcopy(config.test_dataloader.dataset.pipeline)
         if pipeline and 'Load' in pipeline[0]['type'] and 'Image' in pipeline[0]['type']:
@@ -166,6 +193,8 @@ class MonoGAEInferencer:
                        box_mode_3d=Box3DMode.CAM)
         if self.denorm is not None:
             results['denorm'] = self.denorm.astype(np.float32)
+        if self.ground_points is not None:
+            results['ground_points'] = self.ground_points.copy()
         return self.pipeline(results)
 
     @torch.inference_mode()
