@@ -295,7 +295,8 @@ def main(argv=None):
         st.run('synthetic data', [py, 'tools/make_synthetic.py', '--format', 'dair-v2x-i',
                                   '--out', raw, '--frames', str(v['frames']),
                                   '--val-frames', str(v['val_frames']),
-                                  '--seed', str(args.seed), '--scale', str(v['scale'])])
+                                  '--seed', str(args.seed), '--scale', str(v['scale']),
+                                  '--workers', str(args.workers)])
         split = osp.join(raw, 'split.json')
         st.run('convert', [py, 'tools/create_data.py', 'dair-v2x-i', '--root', raw,
                            '--out', data, '--split-file', split,
