@@ -15,7 +15,7 @@ from monogae.ground import (backproject_to_plane, grid_centers, point_plane_heig
                             pose_to_plane)
 from monogae.ground.camera_prior import (camera_ground_map, camera_ground_points,
                                          camera_key, load_camera_ground_points,
-                                         save_camera_ground_points)
+                                         match_camera, save_camera_ground_points)
 from monogae.transforms import (ExtrinsicPerturbation, GenerateCameraGroundPrior,
                                 PackMonoGAEInputs, RandomFlipMono3D, make_results)
 
@@ -68,6 +68,24 @@ def test_camera_key_groups_frames_of_one_camera():
     assert camera_key(cam2, plane) != k
     with pytest.raises(ValueError, match='plane'):
         camera_key(CAM, [0, 0, 0, 1])
+
+
+def test_match_camera_tolerates_rounding_but_not_another_camera():
+    plane = pose_to_plane(6.0, np.deg2rad(12.0), 0.0)
+    other = pose_to_plane(6.5, np.deg2rad(12.0), 0.0)
+    table = {camera_key(CAM, p): dict(cam2img=CAM, denorm=p) for p in (plane, other)}
+    assert match_camera(table, CAM, plane) == camera_key(CAM, plane)
+    # a calibration parsed with other rounding: a plane component just across a
+    # rounding boundary of the key, the focal length 0.004 px off
+    cam = CAM.copy()
+    cam[0, 0] += 0.004
+    near = plane + [0, 0, 0.00006, 0.0]
+    assert camera_key(cam, near) != camera_key(CAM, plane)
+    assert match_camera(table, cam, near) == camera_key(CAM, plane)
+    far = CAM.copy()
+    far[1, 2] += 3.0
+    assert match_camera(table, far, plane) is None
+    assert match_camera(table, CAM, pose_to_plane(6.0, np.deg2rad(14.0), 0.0)) is None
 
 
 def test_camera_map_recovers_a_bumpy_ground_better_than_the_plane():

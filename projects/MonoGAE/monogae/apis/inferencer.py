@@ -144,20 +144,22 @@ class MonoGAEInferencer:
         if camera_ground_points is not None:
             if self.denorm is None:
                 raise InferenceError('camera_ground_points needs the ground plane (denorm)')
-            from monogae.ground.camera_prior import camera_key, load_camera_ground_points
+            from monogae.ground.camera_prior import (camera_key, load_camera_ground_points,
+                                                     match_camera)
             try:
                 cams = load_camera_ground_points(camera_ground_points)
             except (FileNotFoundError, ValueError) as e:
                 raise InferenceError(str(e)) from None
-            key = camera_key(self.cam2img, self.denorm)
-            if key in cams:
+            key = match_camera(cams, self.cam2img, self.denorm)
+            if key is not None:
                 self.ground_points = np.asarray(cams[key]['points'], np.float32)
             else:
                 import logging
 
                 from mmengine.logging import print_log
                 print_log(f'MonoGAEInferencer: {camera_ground_points} has no ground points '
-                          f'of this camera ({key}): its prior is the calibrated plane',
+                          f'of this camera ({camera_key(self.cam2img, self.denorm)}): its '
+                          'prior is the calibrated plane',
                           logger='current', level=logging.WARNING)
                 self.ground_points = np.zeros((0, 3), np.float32)
         self.score_thr = score_thr

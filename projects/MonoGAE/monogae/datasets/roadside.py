@@ -29,7 +29,7 @@ from mmdet3d.structures import CameraInstance3DBoxes
 from mmengine.fileio import load
 from mmengine.logging import print_log
 
-from ..ground.camera_prior import camera_key, load_camera_ground_points
+from ..ground.camera_prior import load_camera_ground_points, match_camera
 
 from .converters.dair_v2x_i import CLASSES as DAIR_CLASSES
 from .converters.rope3d import CLASSES as ROPE3D_CLASSES
@@ -64,14 +64,14 @@ class RoadsideMono3DDataset(Det3DDataset):
                  camera_ground_points: Optional[str] = None,
                  **kwargs) -> None:
         self.camera_ground_points = camera_ground_points
-        self._camera_points = None
+        self._camera_points = self._cameras = None
         if camera_ground_points is not None:
             path = camera_ground_points
             if not osp.isabs(path) and data_root:
                 path = osp.join(data_root, path)
             self.camera_ground_points = path
-            self._camera_points = {k: v['points'] for k, v in
-                                   load_camera_ground_points(path).items()}
+            self._cameras = load_camera_ground_points(path)
+            self._camera_points = {k: v['points'] for k, v in self._cameras.items()}
         if load_type != 'fov_image_based':
             raise ValueError(f"{type(self).__name__}: only load_type='fov_image_based' is "
                              f'supported (one camera per frame), got {load_type!r}')
@@ -157,9 +157,12 @@ class RoadsideMono3DDataset(Det3DDataset):
         denorm = np.asarray(info['denorm'], dtype=np.float32).reshape(-1)
         if denorm.shape != (4,) or not np.all(np.isfinite(denorm)):
             raise ValueError(f'{where}: "denorm" must be 4 finite numbers, got {info["denorm"]!r}')
-        info['denorm'] = denorm
         if self.camera_ground_points is not None:
-            info['camera_key'] = camera_key(cam['cam2img'], denorm)
+            # the key of the file's camera (from the info's own values, as the file was
+            # written), None for a camera it does not hold
+            info['camera_key'] = match_camera(self._cameras, cam['cam2img'],
+                                              np.asarray(info['denorm'], np.float64))
+        info['denorm'] = denorm
         info.setdefault('instances', [])
         if 'sample_idx' in info:
             info['info_sample_idx'] = info['sample_idx']

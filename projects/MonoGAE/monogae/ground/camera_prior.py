@@ -13,6 +13,9 @@ Frames: camera frame (x right, y down, z forward, metres); planes ``a x + b y + 
 
 * :func:`camera_key` -- the key of a fixed camera: its intrinsics and calibrated plane,
   rounded (frames of one camera share both; a recalibrated camera is a new camera).
+* :func:`match_camera` -- the camera of a table that a frame's calibration belongs to
+  (the key, else the nearest within a tolerance: calibration files parsed twice may
+  round differently).
 * :func:`camera_ground_points` -- per camera, the bottom centres of the annotated
   objects of a split (optionally merged per bird's-eye-view cell: the per-cell median,
   which removes the label noise of points that lie close together).
@@ -29,7 +32,7 @@ import numpy as np
 
 from .ground_map import refined_ground_map
 
-__all__ = ['camera_key', 'camera_ground_points', 'camera_ground_map',
+__all__ = ['camera_key', 'match_camera', 'camera_ground_points', 'camera_ground_map',
            'save_camera_ground_points', 'load_camera_ground_points', 'FORMAT']
 
 #: format tag of the camera ground points file
@@ -58,6 +61,33 @@ def camera_key(cam2img, plane) -> str:
     # + 0.0 turns -0.0 into 0.0 so that a rounded zero has one spelling
     return ('K ' + ' '.join(f'{round(v, 2) + 0.0:.2f}' for v in vals) + ' G ' +
             ' '.join(f'{round(v, 4) + 0.0:.4f}' for v in p))
+
+
+def match_camera(table: Mapping[str, Mapping], cam2img, plane, tol_px: float = 0.5,
+                 tol_plane: float = 2e-3) -> Optional[str]:
+    """The key of ``table`` (:func:`camera_ground_points` or a loaded file) whose camera
+    is the one of ``cam2img`` / ``plane``: its :func:`camera_key`, else the entry whose
+    intrinsics differ by at most ``tol_px`` pixels and whose unit-normal plane differs
+    by at most ``tol_plane`` (normal) and ``100 * tol_plane`` m (height) in every
+    component (the closest such entry); None when there is none."""
+    key = camera_key(cam2img, plane)
+    if key in table:
+        return key
+    cam = np.asarray(cam2img, np.float64)[:3, :3]
+    p = np.asarray(plane, np.float64).reshape(4)
+    p = p / np.linalg.norm(p[:3])
+    best, best_d = None, np.inf
+    for k, v in table.items():
+        c2 = np.asarray(v['cam2img'], np.float64)[:3, :3]
+        p2 = np.asarray(v['denorm'], np.float64).reshape(4)
+        p2 = p2 / np.linalg.norm(p2[:3])
+        d_px = np.abs(c2 - cam).max()
+        d_n, d_h = np.abs(p2[:3] - p[:3]).max(), abs(p2[3] - p[3])
+        if d_px <= tol_px and d_n <= tol_plane and d_h <= 100 * tol_plane:
+            d = d_px / tol_px + d_n / tol_plane + d_h / (100 * tol_plane)
+            if d < best_d:
+                best, best_d = k, d
+    return best
 
 
 def _info_camera(info: Mapping, where: str) -> Tuple[np.ndarray, np.ndarray]:
