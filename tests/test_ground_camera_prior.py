@@ -15,7 +15,8 @@ from monogae.ground import (backproject_to_plane, grid_centers, point_plane_heig
                             pose_to_plane)
 from monogae.ground.camera_prior import (camera_ground_map, camera_ground_points,
                                          camera_key, load_camera_ground_points,
-                                         match_camera, save_camera_ground_points)
+                                         match_camera, merge_bev, points_without_frame,
+                                         save_camera_ground_points)
 from monogae.transforms import (ExtrinsicPerturbation, GenerateCameraGroundPrior,
                                 PackMonoGAEInputs, RandomFlipMono3D, make_results)
 
@@ -143,6 +144,21 @@ def test_file_round_trip_and_bad_files(tmp_path):
         load_camera_ground_points(str(nan))
 
 
+def test_merge_bev_is_the_per_cell_median_and_a_frame_can_be_left_out():
+    pts = np.array([[0.1, 5.0, 10.2], [0.4, 5.2, 10.9], [0.9, 5.9, 10.5],  # one cell
+                    [3.5, 6.0, 20.0], [3.2, 6.4, 20.1]])  # another
+    got = merge_bev(pts, 1.0)
+    want = np.array([[0.4, 5.2, 10.5], [3.35, 6.2, 20.05]])
+    np.testing.assert_allclose(got[np.argsort(got[:, 0])], want, atol=1e-6)
+    np.testing.assert_array_equal(merge_bev(pts, 0.0), pts.astype(np.float32))
+    plane, p2 = _bumpy_ground(60)
+    infos = _infos(plane, p2, per_frame=10)
+    entry, = camera_ground_points(infos, bev_cell=0.0).values()
+    np.testing.assert_allclose(points_without_frame(entry, 10), np.delete(p2, range(10, 20), 0),
+                               atol=1e-5)
+    np.testing.assert_array_equal(points_without_frame(entry, 'not a frame'), entry['points'])
+
+
 def test_nan_boxes_are_skipped_and_counted(caplog):
     plane, pts = _bumpy_ground(50)
     infos = _infos(plane, pts)
@@ -219,6 +235,17 @@ def test_converter_writes_the_training_cameras_and_the_dataset_attaches_them(tmp
         assert info['camera_key'] in cams
         np.testing.assert_array_equal(info['ground_points'], cams[info['camera_key']]['points'])
         assert ds[i]['data_samples'].ground_prior_map.shape == (4, 17, 30)
+    # a training frame's prior leaves its own objects out (a test frame's cannot hold
+    # its labels either)
+    tr = DairV2XIDataset(data_root=out, ann_file='dair_v2x_i_infos_train.pkl', pipeline=load,
+                         camera_ground_points='dair_v2x_i_camera_ground_points.pkl')
+    for i in range(len(tr)):
+        info = tr.get_data_info(i)
+        entry = cams[info['camera_key']]
+        own = np.array([inst['bbox_3d'][:3] for inst in info['instances']]).reshape(-1, 3)
+        others = entry['object_points'][entry['object_frames'] != str(info['sample_idx'])]
+        assert len(others) == entry['objects'] - len(own)
+        np.testing.assert_array_equal(info['ground_points'], merge_bev(others, 1.0))
     # a camera the file does not hold: no points, the prior is the calibrated plane
     save_camera_ground_points(str(tmp_path / 'none.pkl'), {})
     ds2 = DairV2XIDataset(data_root=out, ann_file='dair_v2x_i_infos_val.pkl', pipeline=load,

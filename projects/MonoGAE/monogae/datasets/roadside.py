@@ -8,8 +8,9 @@ Info files come from ``tools/create_data.py`` (layout in
 * ``denorm``: float32 ``(4,)`` ground plane (unit normal, b < 0, d = camera height);
 * ``sample_idx``, ``frame_id``;
 * with ``camera_ground_points``: ``ground_points`` (N, 3) float32, the camera-frame
-  ground points of the frame's camera (:mod:`monogae.ground.camera_prior`; empty for a
-  camera the file does not hold), and ``camera_key``;
+  ground points of the frame's camera (:mod:`monogae.ground.camera_prior`; without
+  the frame's own objects, for a training frame; empty for a camera the file does not
+  hold), and ``camera_key`` (None for such a camera);
 * ``ann_info`` (training) / ``eval_ann_info`` (test mode) with ``gt_bboxes_3d``
   (``CameraInstance3DBoxes``, bottom-centre origin ``(0.5, 1.0, 0.5)``),
   ``gt_labels_3d``, ``gt_bboxes``, ``gt_bboxes_labels``, ``centers_2d``, ``depths``
@@ -29,7 +30,8 @@ from mmdet3d.structures import CameraInstance3DBoxes
 from mmengine.fileio import load
 from mmengine.logging import print_log
 
-from ..ground.camera_prior import load_camera_ground_points, match_camera
+from ..ground.camera_prior import (load_camera_ground_points, match_camera,
+                                   points_without_frame)
 
 from .converters.dair_v2x_i import CLASSES as DAIR_CLASSES
 from .converters.rope3d import CLASSES as ROPE3D_CLASSES
@@ -64,14 +66,13 @@ class RoadsideMono3DDataset(Det3DDataset):
                  camera_ground_points: Optional[str] = None,
                  **kwargs) -> None:
         self.camera_ground_points = camera_ground_points
-        self._camera_points = self._cameras = None
+        self._cameras = None
         if camera_ground_points is not None:
             path = camera_ground_points
             if not osp.isabs(path) and data_root:
                 path = osp.join(data_root, path)
             self.camera_ground_points = path
             self._cameras = load_camera_ground_points(path)
-            self._camera_points = {k: v['points'] for k, v in self._cameras.items()}
         if load_type != 'fov_image_based':
             raise ValueError(f"{type(self).__name__}: only load_type='fov_image_based' is "
                              f'supported (one camera per frame), got {load_type!r}')
@@ -111,8 +112,8 @@ class RoadsideMono3DDataset(Det3DDataset):
         data_list = []
         for raw in annotations['data_list']:
             data_list.append(self.parse_data_info(raw))
-        if self._camera_points is not None:
-            unknown = sum(d['camera_key'] not in self._camera_points for d in data_list)
+        if self._cameras is not None:
+            unknown = sum(d['camera_key'] is None for d in data_list)
             if unknown:
                 print_log(f'{name}: {unknown} of {len(data_list)} frames of {self.ann_file} '
                           f'are of cameras without ground points in '
@@ -130,9 +131,11 @@ class RoadsideMono3DDataset(Det3DDataset):
         info = super().get_data_info(idx)
         if 'info_sample_idx' in info:
             info['sample_idx'] = info['info_sample_idx']
-        if self._camera_points is not None:
-            info['ground_points'] = self._camera_points.get(
-                info['camera_key'], np.zeros((0, 3), np.float32)).copy()
+        if self._cameras is not None:
+            entry = self._cameras.get(info['camera_key'])
+            # a training frame's prior leaves its own objects out, as a test frame's
+            info['ground_points'] = np.zeros((0, 3), np.float32) if entry is None else \
+                points_without_frame(entry, info.get('sample_idx')).copy()
         return info
 
     def _where(self, info: dict) -> str:

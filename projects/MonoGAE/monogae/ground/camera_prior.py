@@ -19,6 +19,8 @@ Frames: camera frame (x right, y down, z forward, metres); planes ``a x + b y + 
 * :func:`camera_ground_points` -- per camera, the bottom centres of the annotated
   objects of a split (optionally merged per bird's-eye-view cell: the per-cell median,
   which removes the label noise of points that lie close together).
+* :func:`points_without_frame` -- the prior points of a training frame: its camera's
+  without the frame's own objects (a training frame's prior must not hold its labels).
 * :func:`camera_ground_map` -- a camera's map on the stride grid of a network input.
 * :func:`save_camera_ground_points` / :func:`load_camera_ground_points` -- the file
   ``tools/create_data.py`` writes next to the info files (training split only).
@@ -32,7 +34,8 @@ import numpy as np
 
 from .ground_map import refined_ground_map
 
-__all__ = ['camera_key', 'match_camera', 'camera_ground_points', 'camera_ground_map',
+__all__ = ['camera_key', 'match_camera', 'camera_ground_points', 'merge_bev',
+           'points_without_frame', 'camera_ground_map',
            'save_camera_ground_points', 'load_camera_ground_points', 'FORMAT']
 
 #: format tag of the camera ground points file
@@ -100,16 +103,24 @@ def _info_camera(info: Mapping, where: str) -> Tuple[np.ndarray, np.ndarray]:
     return cam, np.asarray(info['denorm'], np.float64)
 
 
-def _merge_bev(points: np.ndarray, cell: float) -> np.ndarray:
-    """Per-cell median of ``points`` (N, 3) over a bird's-eye-view grid of ``cell`` m in
-    camera x and z (one point per occupied cell)."""
-    ij = np.floor(points[:, [0, 2]] / cell).astype(np.int64)
+def merge_bev(points: np.ndarray, cell: float) -> np.ndarray:
+    """Per-cell median (per coordinate) of ``points`` (N, 3) over a bird's-eye-view
+    grid of ``cell`` m in camera x and z: one point per occupied cell, (M, 3) float32;
+    ``cell`` 0 returns the points."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if cell <= 0 or len(pts) == 0:
+        return pts.astype(np.float32)
+    ij = np.floor(pts[:, [0, 2]] / cell).astype(np.int64)
     _, inv = np.unique(ij, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
-    order = np.argsort(inv, kind='stable')
-    bounds = np.flatnonzero(np.diff(inv[order])) + 1
-    groups = np.split(order, bounds)
-    return np.stack([np.median(points[g], axis=0) for g in groups]).astype(np.float32)
+    counts = np.bincount(inv)
+    starts = np.cumsum(counts) - counts
+    lo, hi = starts + (counts - 1) // 2, starts + counts // 2
+    out = np.empty((len(counts), 3))
+    for c in range(3):  # sorted by cell, then by value: the middle of each run
+        v = pts[np.lexsort((pts[:, c], inv)), c]
+        out[:, c] = 0.5 * (v[lo] + v[hi])
+    return out.astype(np.float32)
 
 
 def camera_ground_points(infos: Sequence[Mapping], bev_cell: float = 1.0,
@@ -118,43 +129,63 @@ def camera_ground_points(infos: Sequence[Mapping], bev_cell: float = 1.0,
 
     Args:
         infos: mmdet3d 1.x frame infos (``tools/create_data.py``): ``images.CAM2.cam2img``,
-            ``denorm`` and ``instances[*].bbox_3d`` (camera frame, bottom centre).
+            ``denorm``, ``sample_idx`` and ``instances[*].bbox_3d`` (camera frame,
+            bottom centre).
         bev_cell: > 0: merge the points of each ``bev_cell`` x ``bev_cell`` m cell of
-            the camera's x-z plane into their median; 0 keeps every point.
+            the camera's x-z plane into their median (:func:`merge_bev`); 0 keeps every
+            point.
         logger: where the count of skipped boxes (non-finite) is logged.
 
     Returns:
-        ``{camera_key: dict(points=(N, 3) float32, cam2img=(3, 3), denorm=(4,),
-        frames=int, objects=int)}``, ``objects`` counting the boxes used.
+        ``{camera_key: dict(points=(N, 3) float32 (merged), object_points=(K, 3)
+        float32, object_frames=(K,) str (the ``sample_idx`` of each object's frame),
+        bev_cell, cam2img=(3, 3), denorm=(4,), frames=int, objects=int)}``; a
+        training frame's own prior leaves its objects out
+        (:func:`points_without_frame`), as a test frame's prior does.
     """
     if not bev_cell >= 0:
         raise ValueError(f'bev_cell must be >= 0, got {bev_cell!r}')
     acc: Dict[str, dict] = {}
     skipped = 0
     for k, info in enumerate(infos):
-        where = f'frame {info.get("sample_idx", k)}'
-        cam, plane = _info_camera(info, where)
+        sid = info.get('sample_idx', k)
+        cam, plane = _info_camera(info, f'frame {sid}')
         key = camera_key(cam, plane)
-        entry = acc.setdefault(key, dict(points=[], cam2img=cam[:3, :3].copy(),
-                                         denorm=plane.copy(), frames=0, objects=0))
+        entry = acc.setdefault(key, dict(object_points=[], object_frames=[],
+                                         cam2img=cam[:3, :3].copy(), denorm=plane.copy(),
+                                         frames=0, objects=0, bev_cell=float(bev_cell)))
         entry['frames'] += 1
         for inst in info.get('instances', []) or []:
             box = np.asarray(inst.get('bbox_3d', ()), np.float64).reshape(-1)
             if box.size < 3 or not np.isfinite(box[:3]).all():
                 skipped += 1
                 continue
-            entry['points'].append(box[:3])
+            entry['object_points'].append(box[:3])
+            entry['object_frames'].append(str(sid))
             entry['objects'] += 1
     for entry in acc.values():
-        pts = np.asarray(entry['points'], np.float64).reshape(-1, 3)
-        if bev_cell > 0 and len(pts):
-            pts = _merge_bev(pts, bev_cell)
-        entry['points'] = pts.astype(np.float32)
+        pts = np.asarray(entry['object_points'], np.float64).reshape(-1, 3)
+        entry['object_points'] = pts.astype(np.float32)
+        entry['object_frames'] = np.asarray(entry['object_frames'], dtype=str).reshape(-1)
+        entry['points'] = merge_bev(pts, bev_cell)
     if skipped and logger is not None:
         from mmengine.logging import print_log
         print_log(f'camera_ground_points: skipped {skipped} boxes with a non-finite '
                   'bottom centre', logger=logger, level=logging.WARNING)
     return acc
+
+
+def points_without_frame(entry: Mapping, sample_idx) -> np.ndarray:
+    """A camera's merged ground points without the objects of frame ``sample_idx``
+    (the prior of one of its training frames, which must not contain the frame's own
+    labels); the camera's ``points`` when that frame is not among its frames."""
+    frames = entry.get('object_frames')
+    if frames is None or len(frames) == 0:
+        return np.asarray(entry['points'], np.float32)
+    own = frames == str(sample_idx)
+    if not own.any():
+        return np.asarray(entry['points'], np.float32)
+    return merge_bev(np.asarray(entry['object_points'])[~own], entry.get('bev_cell', 0.0))
 
 
 def camera_ground_map(cam2img, plane, points: np.ndarray, img_hw: Sequence[int],
@@ -184,6 +215,11 @@ def save_camera_ground_points(path: str, table: Mapping[str, Mapping],
     """Write :func:`camera_ground_points`' table (pickle with a format tag)."""
     out = dict(format=FORMAT, meta=dict(meta or {}),
                cameras={k: dict(points=np.asarray(v['points'], np.float32).reshape(-1, 3),
+                                object_points=np.asarray(v.get('object_points', ()),
+                                                         np.float32).reshape(-1, 3),
+                                object_frames=np.asarray(v.get('object_frames', ()),
+                                                         dtype=str).reshape(-1),
+                                bev_cell=float(v.get('bev_cell', 0.0)),
                                 cam2img=np.asarray(v['cam2img'], np.float64)[:3, :3],
                                 denorm=np.asarray(v['denorm'], np.float64).reshape(4),
                                 frames=int(v['frames']), objects=int(v['objects']))
@@ -215,4 +251,14 @@ def load_camera_ground_points(path: str) -> Dict[str, dict]:
             raise ValueError(f'{path}: cameras[{key!r}].points must be (N, 3)')
         if not np.isfinite(pts).all():
             raise ValueError(f'{path}: cameras[{key!r}].points has non-finite values')
+        obj = np.asarray(v.get('object_points', np.zeros((0, 3))), np.float64)
+        frames = np.asarray(v.get('object_frames', ()), dtype=str).reshape(-1)
+        if obj.ndim != 2 or obj.shape[1] != 3 or len(frames) != len(obj):
+            raise ValueError(f'{path}: cameras[{key!r}].object_points must be (K, 3) with '
+                             'one object_frames entry each')
+        if not np.isfinite(obj).all():
+            raise ValueError(f'{path}: cameras[{key!r}].object_points has non-finite values')
+        for field in ('cam2img', 'denorm'):
+            if field not in v:
+                raise ValueError(f'{path}: cameras[{key!r}] has no {field}')
     return cams
