@@ -5,7 +5,8 @@
 with ``gt_instances_3d`` (bottom-centre ``CameraInstance3DBoxes``, ``labels_3d``,
 ``centers_2d`` = projected gravity centres, ``depths``), ``gt_instances`` (2D boxes
 from the projected corners, clipped to the image), ``gt_ground_map`` (4 or 1, Hg, Wg)
-and ``gt_ground_mask`` at stride 16 of the padded input, and the metainfo keys of the
+and ``gt_ground_mask`` at stride 16 of the padded input, ``ground_prior_map`` (4, Hg, Wg:
+the flat ground plane in every cell), and the metainfo keys of the
 data interface (``cam2img``, ``ori_cam2img``, ``flip``, ``scale_factor``, ...).
 The scene is a roadside camera ``cam_height`` metres above a flat ground plane
 ``(0, -1, 0, cam_height)``; objects stand on it.
@@ -113,6 +114,9 @@ def make_fake_batch(batch_size: int = 2, img_shape: Sequence[int] = (128, 224),
         gmap, gmask = _ground_map(pad_h, pad_w, cam2img, cam_height, ground_repr)
         ds.gt_ground_map = gmap
         ds.gt_ground_mask = gmask
+        # the camera ground prior of a flat ground: the plane in every stride-16 cell
+        ds.ground_prior_map = torch.tensor([0.0, -1.0, 0.0, cam_height])[:, None, None].repeat(
+            1, int(math.ceil(pad_h / 16)), int(math.ceil(pad_w / 16)))
         ds.set_metainfo(dict(
             sample_idx=i, img_path=f'fake_{i}.jpg', cam2img=cam2img.tolist(),
             ori_cam2img=cam2img.tolist(), img_shape=(h, w), ori_shape=(h, w),
