@@ -305,3 +305,25 @@ def test_detector_predicts_a_residual_on_the_camera_map_and_trains():
     data = model.data_preprocessor(copy.deepcopy(batch), True)
     with pytest.raises(KeyError, match='GenerateCameraGroundPrior'):
         model.loss(data['inputs'], data['data_samples'])
+
+
+def test_create_data_writes_the_file_from_an_existing_info_file(tmp_path, capsys):
+    import importlib.util
+    root = osp.dirname(osp.dirname(osp.abspath(__file__)))
+    spec = importlib.util.spec_from_file_location(
+        'create_data', osp.join(root, 'tools', 'create_data.py'))
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    plane, pts = _bumpy_ground(100)
+    info = tmp_path / 'dair_v2x_i_infos_train.pkl'
+    mmengine.dump(dict(metainfo=dict(classes=['Car']), data_list=_infos(plane, pts)),
+                  str(info))
+    assert tool.main(['camera-ground-points', '--info', str(info)]) == 0
+    cams = load_camera_ground_points(str(tmp_path / 'dair_v2x_i_camera_ground_points.pkl'))
+    assert next(iter(cams.values()))['objects'] == len(pts)
+    bad = tmp_path / 'bad_infos_train.pkl'
+    bad.write_bytes(b'not a pickle')
+    assert tool.main(['camera-ground-points', '--info', str(bad)]) == 2
+    assert 'bad_infos_train.pkl' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tool.main(['camera-ground-points'])  # --info is required

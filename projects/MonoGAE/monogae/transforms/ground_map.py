@@ -8,6 +8,7 @@ from mmdet3d.registry import TRANSFORMS
 from mmdet3d.structures import CameraInstance3DBoxes
 from mmengine.logging import print_log
 
+from ..ground.camera_prior import camera_ground_map
 from ..ground.ground_map import equation_map, ground_depth_map, refined_ground_map
 from .common import field_name, get_cam2img, get_plane, input_hw, to_numpy
 
@@ -170,7 +171,6 @@ class GenerateCameraGroundPrior(BaseTransform):
             raise KeyError(f"{field_name(results, 'ground_points')} is missing: "
                            'GenerateCameraGroundPrior needs the dataset option '
                            'camera_ground_points (the file tools/create_data.py writes)')
-        from ..ground.camera_prior import camera_ground_map
         pts = np.asarray(results['ground_points'], np.float64).reshape(-1, 3)
         gmap, refined = camera_ground_map(
             get_cam2img(results), get_plane(results), pts, input_hw(results), self.stride,

@@ -30,6 +30,7 @@ from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, 
 
 import numpy as np
 
+from ...ground.camera_prior import camera_ground_points, save_camera_ground_points
 from ..geometry import (box_iou_2d, gravity_centers, kitti_difficulty, observation_angle,
                         point_plane_height, project_points, projected_boxes_2d, wrap_angle)
 
@@ -357,7 +358,6 @@ def write_camera_ground_points(data_list: Sequence[dict], path: str, source: str
     """Per fixed camera, the ground points of the frames ``data_list`` (a training
     split; :func:`monogae.ground.camera_prior.camera_ground_points`), written to
     ``path``."""
-    from ...ground.camera_prior import camera_ground_points, save_camera_ground_points
     table = camera_ground_points(data_list, bev_cell=bev_cell)
     save_camera_ground_points(path, table, meta=dict(source=source, bev_cell=bev_cell,
                                                      frames=len(data_list)))
