@@ -261,7 +261,7 @@ def test_detector_predicts_a_residual_on_the_camera_map_and_trains():
     from mmdet3d.registry import MODELS
     from mmengine import Config
 
-    from monogae.models.testing import make_fake_batch
+    from monogae.models.testing import ground_branch_outputs, make_fake_batch
     root = osp.dirname(osp.dirname(osp.abspath(__file__)))
     cfg = copy.deepcopy(Config.fromfile(
         osp.join(root, 'configs', '_base_', 'models', 'monogae_r18_small.py')).model)
@@ -281,12 +281,8 @@ def test_detector_predicts_a_residual_on_the_camera_map_and_trains():
     prior1 = right[:, None, None].repeat(1, 4, 8)
     batch['data_samples'][0].ground_prior_map = prior0
     batch['data_samples'][1].ground_prior_map = prior1
-    model.eval()
-    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    data, feats, prior, gmap = ground_branch_outputs(model, batch)
     with torch.no_grad():
-        feats = model.extract_feat(data['inputs'])
-        prior = model.ground_prior_planes(data['data_samples'], feats[0])
-        gmap = model.forward_ground(feats, prior=prior)['ground_map']
         zero = model.forward_ground(feats, prior=torch.zeros_like(prior))['ground_map']
     assert gmap.shape == (2, 4, 4, 8)
     # the prediction is the prior plus a residual that does not depend on it
@@ -296,7 +292,8 @@ def test_detector_predicts_a_residual_on_the_camera_map_and_trains():
     assert torch.allclose(gmap[0, :, :, 4:].mean((1, 2)), right, atol=0.05)
     # a frame smaller than the grid: its edge cells carry on
     small = model.ground_module(feats, prior=prior[:, :, :3, :7])['ground_map']
-    torch.testing.assert_close(small - zero, prior[:, :, [0, 1, 2, 2]][..., [0, 1, 2, 3, 4, 5, 6, 6]])
+    edge = prior[:, :, [0, 1, 2, 2]][..., [0, 1, 2, 3, 4, 5, 6, 6]]
+    torch.testing.assert_close(small - zero, edge)
     model.train()
     data = model.data_preprocessor(copy.deepcopy(batch), True)
     losses = model.loss(data['inputs'], data['data_samples'])

@@ -9,7 +9,7 @@ from mmdet3d.registry import MODELS
 from mmengine import Config
 
 import monogae.models  # noqa: F401
-from monogae.models.testing import make_fake_batch
+from monogae.models.testing import ground_branch_outputs, make_fake_batch
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
@@ -172,12 +172,7 @@ def test_ground_prior_starts_at_the_calibrated_plane_and_follows_it():
     tilted = torch.tensor([0.05, -0.97, -0.2, 5.0])
     tilted[:3] /= tilted[:3].norm()
     batch['data_samples'][1].set_metainfo(dict(denorm=tilted.tolist()))
-    model.eval()
-    data = model.data_preprocessor(copy.deepcopy(batch), False)
-    with torch.no_grad():
-        feats = model.extract_feat(data['inputs'])
-        prior = model.ground_prior_planes(data['data_samples'], feats[0])
-        gmap = model.forward_ground(feats, prior=prior)['ground_map']
+    data, feats, prior, gmap = ground_branch_outputs(model, batch)
     # a fresh predictor outputs ~0: the map equals each frame's plane everywhere
     assert torch.allclose(gmap[0].mean((1, 2)), torch.tensor([0, -1.0, 0, 7.5]), atol=0.05)
     assert torch.allclose(gmap[1].mean((1, 2)), tilted, atol=0.05)

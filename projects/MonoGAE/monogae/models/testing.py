@@ -12,14 +12,14 @@ The scene is a roadside camera ``cam_height`` metres above a flat ground plane
 ``(0, -1, 0, cam_height)``; objects stand on it.
 """
 import math
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from mmdet3d.structures import CameraInstance3DBoxes, Det3DDataSample, points_cam2img
 from mmengine.structures import InstanceData
 
-__all__ = ['make_fake_batch', 'fake_cam2img']
+__all__ = ['make_fake_batch', 'fake_cam2img', 'ground_branch_outputs']
 
 _SIZES = [(4.2, 1.6, 1.8), (0.8, 1.75, 0.7), (1.8, 1.7, 0.6), (9.0, 3.0, 2.5)]
 
@@ -130,3 +130,18 @@ def make_fake_batch(batch_size: int = 2, img_shape: Sequence[int] = (128, 224),
         imgs.append(torch.from_numpy(img))
         samples.append(ds)
     return dict(inputs=dict(img=imgs), data_samples=samples)
+
+
+def ground_branch_outputs(model, batch: Dict) -> Tuple[Dict, tuple, Optional[torch.Tensor],
+                                                       torch.Tensor]:
+    """Eval-mode ground branch of ``model`` on ``batch`` (not modified): ``(data, feats,
+    prior, ground_map)`` -- the preprocessed batch, the neck features, the model's
+    ground prior (``ground_prior_planes``) and the predicted plane map."""
+    import copy
+    model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    with torch.no_grad():
+        feats = model.extract_feat(data['inputs'])
+        prior = model.ground_prior_planes(data['data_samples'], feats[0])
+        gmap = model.forward_ground(feats, prior=prior)['ground_map']
+    return data, feats, prior, gmap
