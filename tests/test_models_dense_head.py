@@ -471,3 +471,102 @@ def test_scene_depth_targets_ground_and_nearest_box_and_training():
     assert torch.isfinite(loss) and loss > 0
     loss.backward()
     assert model.proposal_head.out_conv.weight.grad[-1].abs().sum() > 0
+
+
+def _corner_model(depth_from_corners=True):
+    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
+    cfg.num_queries = 20
+    cfg.bbox_head.depth_from_ground = 'pred'
+    cfg.bbox_head.refine_proposals = True
+    cfg.bbox_head.with_keypoints = True
+    cfg.bbox_head.depth_from_corners = depth_from_corners
+    cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
+    cfg.ground_prior = 'denorm'
+    torch.manual_seed(0)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    return model
+
+
+def test_corner_ground_depth_is_exact_for_true_corners_on_a_pitched_plane():
+    """corner_ground_depth: the rays of the 4 true bottom corners (keypoints 2, 3, 6,
+    7) meet a pitched, rolled ground plane at the box's bottom corners; their mean's z
+    is the gravity centre's depth (camera boxes are upright in the camera's y)."""
+    from mmdet3d.structures import CameraInstance3DBoxes, points_cam2img
+    from monogae.models.head import keypoint_targets
+    model = _corner_model(depth_from_corners=False)
+    head = model.bbox_head
+    cam = torch.tensor([[400.0, 0, 240, 0], [0, 400.0, 144, 0], [0, 0, 1, 0],
+                        [0, 0, 0, 1]])
+    h, w = 288, 480
+    # first a level ground 6 m below the camera (the boxes' bottoms at y = 6)
+    boxes = torch.tensor([[2.0, 6.0, 20.0, 4.0, 1.5, 1.8, 0.5],
+                          [-3.0, 6.0, 45.0, 4.5, 1.6, 1.9, -1.2]])
+    grav = CameraInstance3DBoxes(boxes, origin=(0.5, 1.0, 0.5)).gravity_center
+    c2d = points_cam2img(grav, cam)
+    kpt, valid = keypoint_targets(boxes, c2d, cam, (h, w))
+    center = c2d / torch.tensor([w, h])
+    meta = dict(img_shape=(h, w), cam2img=cam.tolist(), denorm=[0.0, -1.0, 0.0, 6.0])
+    depth, ok = head.corner_ground_depth(center[None, None], kpt[None, None], [meta])
+    assert ok.all()
+    assert torch.allclose(depth[0, 0], grav[:, 2], atol=1e-3)
+    # then a pitched, rolled plane (normal up: b < 0) as a plane map: the bottom
+    # corners moved along the camera's y onto it, their projections as keypoints
+    plane = torch.tensor([0.05, -0.97, 0.2, 5.0])
+    plane = plane / plane[:3].norm()
+    assert float(plane[1]) < 0
+    corners = CameraInstance3DBoxes(boxes, origin=(0.5, 1.0, 0.5)).corners
+    bottom = corners[:, [2, 3, 6, 7]]  # (N, 4, 3)
+    n, d = plane[:3], plane[3]
+    t = -(bottom @ n + d) / n[1]
+    on_plane = bottom + t[..., None] * torch.tensor([0.0, 1.0, 0.0])
+    uv = points_cam2img(on_plane.reshape(-1, 3), cam).reshape(2, 4, 2)
+    full = torch.zeros(2, 8, 2)
+    full[:, [2, 3, 6, 7]] = (uv - c2d[:, None]) / torch.tensor([w, h])
+    gmap = plane[None, :, None, None].expand(1, 4, h // 16, w // 16).contiguous()
+    depth, ok = head.corner_ground_depth(center[None, None],
+                                         full.reshape(1, 1, 2, 16), [meta], gmap)
+    assert ok.all()
+    assert torch.allclose(depth[0, 0], on_plane[..., 2].mean(-1), atol=1e-3)
+
+
+def test_depth_from_corners_is_a_trained_third_candidate_of_both_heads():
+    """depth_from_corners: the dense head and the decoder get a 4th depth channel
+    (the corners' log-sigma), the corner candidate is fused and trained
+    (enc.loss_depth_corners, loss_depth_corners); predictions report depth_corners;
+    without the option the candidate is only reported at test time."""
+    model = _corner_model()
+    assert model.proposal_head.num_depth_outputs == 4
+    assert model.bbox_head.num_depth_outputs == 4
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    model.train()
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    for key in ('enc.loss_depth_corners', 'loss_depth_corners', 'd0.loss_depth_corners'):
+        assert key in losses and torch.isfinite(losses[key]), key
+    sum(v for k, v in losses.items() if 'loss' in k).backward()
+    w = model.bbox_head.depth_branches[-1].layers[-1].weight.grad
+    assert w is not None and w[3].abs().sum() > 0  # the corners' log-sigma learns
+    model.eval()
+    with torch.no_grad():
+        res = model.predict(data['inputs'], data['data_samples'])
+    assert all(hasattr(r.pred_instances_3d, 'depth_corners') for r in res)
+    # the fused depth lies between the candidates
+    r = res[0].pred_instances_3d
+    lo = torch.minimum(torch.minimum(r.depth_direct, r.depth_ground), r.depth_corners)
+    hi = torch.maximum(torch.maximum(r.depth_direct, r.depth_ground), r.depth_corners)
+    z = r.bboxes_3d.gravity_center[:, 2]
+    assert ((z >= lo - 1e-3) & (z <= hi + 1e-3)).all()
+    plain = _corner_model(depth_from_corners=False)
+    assert plain.proposal_head.num_depth_outputs == 3
+    plain.train()
+    data = plain.data_preprocessor(copy.deepcopy(batch), True)
+    assert not any('corners' in k for k in plain.loss(data['inputs'], data['data_samples']))
+    plain.eval()
+    with torch.no_grad():
+        res = plain.predict(data['inputs'], data['data_samples'])
+    assert hasattr(res[0].pred_instances_3d, 'depth_corners')
+    with pytest.raises(ValueError, match='depth_from_corners'):
+        bad = copy.deepcopy(Config.fromfile(SMALL).model)
+        bad.bbox_head.depth_from_corners = True
+        MODELS.build(bad)

@@ -80,6 +80,10 @@ class DenseProposalHead(BaseModule):
             ground plane fills in the background).  0: off.
         num_keypoints (int): keypoint offsets per cell (16 with the decoder head's
             ``with_keypoints``: set by the detector), else 0.
+        num_depth_outputs (int): depth channels per cell, 3 (depth logit, its
+            log-sigma, the ground candidate's log-sigma) or 4 (plus the bottom
+            corners' candidate: the decoder head's ``depth_from_corners``; set by the
+            detector).
         fine_channels (int, optional): channels of a finer backbone feature (the
             detector's ``fine_feature_index``, e.g. the stride-4 stage): the conv
             tower's output is upsampled (bilinear) to its size and added to a 1x1
@@ -104,6 +108,7 @@ class DenseProposalHead(BaseModule):
                  nms_kernel: int = 3,
                  fine_channels: Optional[int] = None,
                  num_keypoints: int = 0,
+                 num_depth_outputs: int = 3,
                  scene_depth_weight: float = 0.0,
                  init_cfg=None) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -129,11 +134,14 @@ class DenseProposalHead(BaseModule):
         for _ in range(num_convs):
             tower += [nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True)]
         self.tower = nn.Sequential(*tower)
-        # outputs: class (K), centre offset (2), lrtb (4), depth (3), size (3), heading,
+        # outputs: class (K), centre offset (2), lrtb (4), depth (3|4), size (3), heading,
         # keypoints (num_keypoints, may be 0)
         self.num_keypoints = int(num_keypoints)
         self.scene_depth_weight = float(scene_depth_weight)
-        self.splits = (num_classes, 2, 4, 3, 3, 2 * num_angle_bins, self.num_keypoints,
+        self.num_depth_outputs = int(num_depth_outputs)
+        if self.num_depth_outputs not in (3, 4):
+            raise ValueError(f'num_depth_outputs must be 3 or 4, got {num_depth_outputs}')
+        self.splits = (num_classes, 2, 4, self.num_depth_outputs, 3, 2 * num_angle_bins, self.num_keypoints,
                        1 if self.scene_depth_weight > 0 else 0)
         self.out_conv = nn.Conv2d(c, sum(self.splits), 1)
         self.loss_heatmap = MODELS.build(loss_heatmap)
@@ -210,6 +218,8 @@ class DenseProposalHead(BaseModule):
                    ground_log_var=depth[..., 2], dim_res=dims,
                    angle_cls=angle[..., :self.num_angle_bins],
                    angle_res=angle[..., self.num_angle_bins:])
+        if self.num_depth_outputs > 3:
+            raw['corners_log_var'] = depth[..., 3]
         if self.num_keypoints:
             raw['kpt'] = kpt
         res = dict(raw, center=center, lrtb=lrtb.sigmoid())

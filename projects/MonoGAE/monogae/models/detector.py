@@ -190,7 +190,9 @@ class MonoGAE(Base3DDetector):
                                  embed_dims=self.embed_dims,
                                  num_angle_bins=self.bbox_head.num_angle_bins,
                                  num_keypoints=16 if getattr(
-                                     self.bbox_head, 'with_keypoints', False) else 0)
+                                     self.bbox_head, 'with_keypoints', False) else 0,
+                                 num_depth_outputs=max(3, getattr(
+                                     self.bbox_head, 'num_depth_outputs', 3)))
             self.proposal_head = MODELS.build(proposal_head)
         else:
             self.query_embedding = nn.Embedding(num_queries, self.embed_dims * 2)

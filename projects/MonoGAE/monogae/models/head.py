@@ -144,6 +144,10 @@ class MonoGAEHead(BaseModule):
             content.  The residual layers start at zero.
         with_keypoints (bool): predict and supervise the 8 projected box corners
             (module docstring); auxiliary, the decoded boxes do not use them.
+        depth_from_corners (bool): with ``with_keypoints`` and ``depth_from_ground``, a
+            third depth candidate: the ground-plane depth of the 4 predicted bottom
+            corners (:meth:`corner_ground_depth`), with its own log-variance and
+            Laplacian loss, in the uncertainty-weighted ensemble.
         loss_* (dict): loss configs (``loss_kpt``: the keypoints').
         train_cfg (dict): ``assigner``.
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
@@ -168,6 +172,7 @@ class MonoGAEHead(BaseModule):
                  ground_stride: int = 16,
                  refine_proposals: bool = False,
                  with_keypoints: bool = False,
+                 depth_from_corners: bool = False,
                  loss_cls: dict = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0,
                                        alpha=0.25, loss_weight=2.0),
                  loss_bbox: dict = dict(type='mmdet.L1Loss', loss_weight=10.0),
@@ -195,6 +200,11 @@ class MonoGAEHead(BaseModule):
         self.ground_stride = ground_stride
         self.refine_proposals = bool(refine_proposals)
         self.with_keypoints = bool(with_keypoints)
+        self.depth_from_corners = bool(depth_from_corners)
+        if self.depth_from_corners and not (self.with_keypoints and
+                                            depth_from_ground is not None):
+            raise ValueError('depth_from_corners needs with_keypoints=True and a '
+                             'depth_from_ground')
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
         self.train_cfg.setdefault('assigner', _default_assigner())
@@ -224,12 +234,19 @@ class MonoGAEHead(BaseModule):
         self.num_skipped_gt = 0
         self._init_layers()
 
+    @property
+    def num_depth_outputs(self) -> int:
+        """Channels of the depth branch: depth logit and its log-sigma, plus one
+        log-sigma per further candidate (ground plane; bottom corners)."""
+        return 2 + (self.depth_from_ground is not None) + self.depth_from_corners
+
     def _init_layers(self) -> None:
         c, n = self.embed_dims, self.num_pred_layer
         self.cls_branches = nn.ModuleList([nn.Linear(c, self.num_classes) for _ in range(n)])
         self.reg_branches = nn.ModuleList([MLP(c, c, 6, 3) for _ in range(n)])
-        # direct depth, its log-sigma (+ the log-sigma of the ground-plane depth)
-        n_depth = 3 if self.depth_from_ground is not None else 2
+        # direct depth, its log-sigma (+ the log-sigmas of the ground-plane depth and
+        # of the bottom corners' ground-plane depth)
+        n_depth = self.num_depth_outputs
         self.depth_branches = nn.ModuleList([MLP(c, c, n_depth, 2) for _ in range(n)])
         self.dim_branches = nn.ModuleList([MLP(c, c, 3, 2) for _ in range(n)])
         self.angle_branches = nn.ModuleList(
@@ -292,8 +309,10 @@ class MonoGAEHead(BaseModule):
             reg = torch.cat([reg[..., :2], reg[..., 2:6] + base['lrtb_logit']], -1)
             n = depth_out.shape[-1]
             lv_ground = base['ground_log_var'] if n > 2 else base['depth_log_var']
-            depth_out = depth_out + torch.stack(
-                [base['depth_logit'], base['depth_log_var'], lv_ground][:n], -1)
+            bases = [base['depth_logit'], base['depth_log_var'], lv_ground]
+            if n > 3:
+                bases.append(base['corners_log_var'])
+            depth_out = depth_out + torch.stack(bases[:n], -1)
             dim_res = dim_res + base['dim_res']
             angle = angle + torch.cat([base['angle_cls'], base['angle_res']], -1)
         out = dict(
@@ -307,6 +326,8 @@ class MonoGAEHead(BaseModule):
             dim_res=dim_res,
             angle_cls=angle[..., :self.num_angle_bins],
             angle_res=angle[..., self.num_angle_bins:])
+        if depth_out.shape[-1] > 3:
+            out['corners_log_var'] = depth_out[..., 3]
         if kpt is not None:
             out['kpt'] = kpt
         return out
@@ -363,6 +384,30 @@ class MonoGAEHead(BaseModule):
                                                fill_value=0.0)
         return depth, valid
 
+    def corner_ground_depth(self, center: Tensor, kpt: Tensor, batch_img_metas: List[dict],
+                            ground_map: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        """Ground-plane depth of queries from their 4 predicted bottom corners.
+
+        Each bottom corner's ray (the keypoints 2, 3, 6, 7 of mmdet3d's corner order, at
+        ``y = 0`` of the bottom-centre box) meets the ground plane at that pixel (no lift:
+        the corners lie on the ground); the mean of the 4 points is the bottom centre,
+        whose z is the gravity centre's (camera boxes are upright in the camera's y).
+
+        Args:
+            center: (L, B, Q, 2) projected gravity centres normalised by the input size.
+            kpt: (L, B, Q, 16) corner offsets from the centre normalised by (W, H).
+            batch_img_metas, ground_map: as :meth:`ground_depth`.
+        Returns:
+            depth (L, B, Q) and valid (L, B, Q): all 4 rays meet the plane (0.5-300 m).
+        """
+        L, B, Q, _ = center.shape
+        uv = center[..., None, :] + kpt.reshape(L, B, Q, 8, 2)[..., [2, 3, 6, 7], :]
+        depth, valid = self.ground_depth(uv.reshape(L, B, Q * 4, 2),
+                                         uv.new_zeros(L, B, Q * 4), batch_img_metas,
+                                         ground_map)
+        depth, valid = depth.reshape(L, B, Q, 4), valid.reshape(L, B, Q, 4)
+        return depth.mean(-1), valid.all(-1)
+
     def forward(self, hidden_states: Tensor, references: Tensor,
                 last_only: bool = False, ground_map: Optional[Tensor] = None,
                 batch_img_metas: Optional[List[dict]] = None,
@@ -409,6 +454,7 @@ class MonoGAEHead(BaseModule):
                         batch_img_metas: Optional[List[dict]]) -> Dict[str, Tensor]:
         res['depth'] = 1.0 / (res.pop('depth_logit').sigmoid() + 1e-6) - 1.0
         ground_log_var = res.pop('ground_log_var')
+        corners_log_var = res.pop('corners_log_var', None)
         if self.depth_from_ground is not None and batch_img_metas is not None:
             # 3D height from the most likely class's mean size (the class is not known
             # before matching; the class-mean heights of one dataset are close).  Centre,
@@ -424,6 +470,12 @@ class MonoGAEHead(BaseModule):
             res['depth_direct'], res['log_var_direct'] = res['depth'], res['depth_log_var']
             res['depth_ground'], res['log_var_ground'] = g_depth, ground_log_var
             res['ground_valid'] = valid
+            # the bottom corners' candidate: fused with depth_from_corners, else only
+            # reported at test time (the analysis tool's candidates)
+            if 'kpt' in res and (corners_log_var is not None or not self.training):
+                res['depth_corners'], res['corners_valid'] = self.corner_ground_depth(
+                    res['center'].detach(), res['kpt'].detach(), batch_img_metas,
+                    ground_map.detach() if ground_map is not None else None)
             # uncertainty-weighted ensemble (inverse variance of the Laplacian scales,
             # as MonoFlex combines its depth candidates).  The weights use the
             # candidates' log-variances detached: each log-variance is learned by its
@@ -431,10 +483,15 @@ class MonoGAEHead(BaseModule):
             # also trains them, it inflates the direct candidate's variance to move
             # weight to the ground candidate, which slows the direct depth's own
             # learning -- a +0.3 m bias after 150 steps on the overfit frames.)
-            lv = torch.stack([res['depth_log_var'],
-                              ground_log_var.masked_fill(~valid, 1e4)], -1).detach()
+            cands = [res['depth'], g_depth]
+            lvs = [res['depth_log_var'], ground_log_var.masked_fill(~valid, 1e4)]
+            if corners_log_var is not None:
+                res['log_var_corners'] = corners_log_var
+                cands.append(res['depth_corners'].masked_fill(~res['corners_valid'], 0.0))
+                lvs.append(corners_log_var.masked_fill(~res['corners_valid'], 1e4))
+            lv = torch.stack(lvs, -1).detach()
             w = torch.softmax(-2.0 * lv, -1)
-            res['depth'] = w[..., 0] * res['depth'] + w[..., 1] * g_depth
+            res['depth'] = (w * torch.stack(cands, -1)).sum(-1)
             res['depth_log_var'] = -0.5 * torch.logsumexp(-2.0 * lv, -1)
         return res
 
@@ -581,6 +638,10 @@ class MonoGAEHead(BaseModule):
             losses['loss_depth_ground'] = self.loss_depth(
                 sel['depth_ground'], sel['log_var_ground'], tgt['depth'],
                 weight=sel['ground_valid'].float(), avg_factor=num_pos)
+        if 'log_var_corners' in sel:
+            losses['loss_depth_corners'] = self.loss_depth(
+                sel['depth_corners'], sel['log_var_corners'], tgt['depth'],
+                weight=sel['corners_valid'].float(), avg_factor=num_pos)
         return losses
 
     def loss(self, hidden_states: Tensor, references: Tensor,
@@ -682,7 +743,7 @@ class MonoGAEHead(BaseModule):
             r3.labels_3d = labels
             r3.depth_log_var = outs['depth_log_var'][b, q]
             # the depth candidates (z of the gravity centre, metres; a flip keeps z)
-            for name in ('depth_direct', 'depth_ground'):
+            for name in ('depth_direct', 'depth_ground', 'depth_corners'):
                 if name in outs:
                     setattr(r3, name, outs[name][b, q])
             r3.query_index = q  # which decoder query each prediction comes from
