@@ -187,6 +187,26 @@ def test_flipped_frame_prior_equals_flipped_prior():
     assert gen.totals['frames'] == 2 and gen.totals['calibrated_plane_only'] == 0
 
 
+def test_prior_cache_returns_the_same_map_and_misses_on_changed_inputs():
+    """The LRU cache of GenerateCameraGroundPrior: a repeated frame is a hit with the
+    uncached map (a copy: editing it does not change the cache); moved points or a
+    flip are misses; cache_size bounds the entries."""
+    r = _results_with_points()
+    ref = GenerateCameraGroundPrior(stride=16, cache_size=0)(copy.deepcopy(r))
+    gen = GenerateCameraGroundPrior(stride=16, cache_size=2)
+    a = gen(copy.deepcopy(r))['ground_prior_map']
+    a[:] = 0.0
+    b = gen(copy.deepcopy(r))['ground_prior_map']
+    np.testing.assert_array_equal(b, ref['ground_prior_map'])
+    assert gen.totals['cache_hits'] == 1
+    moved = copy.deepcopy(r)
+    moved['ground_points'] = moved['ground_points'] + np.float32(0.3)
+    c = gen(moved)['ground_prior_map']
+    assert not np.allclose(c, b)
+    gen(RandomFlipMono3D(flip_ratio=1.0)(copy.deepcopy(r)))
+    assert gen.totals['cache_hits'] == 1 and len(gen._cache) == 2
+
+
 def test_perturbation_moves_the_points_with_the_camera():
     r = _results_with_points()
     h0 = point_plane_height(r['ground_points'].astype(np.float64), r['denorm'])
@@ -282,6 +302,8 @@ def test_detector_predicts_a_residual_on_the_camera_map_and_trains():
     batch['data_samples'][0].ground_prior_map = prior0
     batch['data_samples'][1].ground_prior_map = prior1
     data, feats, prior, gmap = ground_branch_outputs(model, batch)
+    assert len(prior) == 2  # one map per frame; the module pads each to its grid
+    prior = torch.stack(prior)
     with torch.no_grad():
         zero = model.forward_ground(feats, prior=torch.zeros_like(prior))['ground_map']
     assert gmap.shape == (2, 4, 4, 8)
@@ -294,6 +316,11 @@ def test_detector_predicts_a_residual_on_the_camera_map_and_trains():
     small = model.ground_module(feats, prior=prior[:, :, :3, :7])['ground_map']
     edge = prior[:, :, [0, 1, 2, 2]][..., [0, 1, 2, 3, 4, 5, 6, 6]]
     torch.testing.assert_close(small - zero, edge)
+    # frames of different sizes in one batch: each map is padded to the grid once
+    mixed = model.ground_module(feats, prior=[prior0, prior1[:, :3, :7]])['ground_map']
+    torch.testing.assert_close(mixed - zero, torch.stack([prior0, edge[1]]))
+    with pytest.raises(ValueError, match='prior map 1'):
+        model.ground_module(feats, prior=[prior0, prior1.repeat(1, 2, 1)])
     model.train()
     data = model.data_preprocessor(copy.deepcopy(batch), True)
     losses = model.loss(data['inputs'], data['data_samples'])

@@ -8,27 +8,15 @@
 # would pull the map away from the camera's measured ground.
 _base_ = ['../monogae_r18_synthetic.py']
 
-input_size = (480, 288)
 ground_map_stride = 16
-train_pipeline = [
-    dict(type='LoadImageFromFileMono3D'),
-    dict(type='LoadAnnotations3D', with_bbox=True, with_label=True, with_attr_label=False,
-         with_bbox_3d=True, with_label_3d=True, with_bbox_depth=True),
-    dict(type='ResizeMono3D', scale=input_size, keep_ratio=False),
-    dict(type='RandomFlipMono3D', flip_ratio=0.5),
-    dict(type='GenerateGroundPlaneMap', mode='refined', stride=ground_map_stride,
-         refined_cells_only=True),
-    dict(type='GenerateCameraGroundPrior', stride=ground_map_stride),
-    dict(type='PackMonoGAEInputs',
-         keys=['img', 'gt_bboxes', 'gt_bboxes_labels', 'gt_bboxes_3d', 'gt_labels_3d',
-               'centers_2d', 'depths']),
-]
-test_pipeline = [
-    dict(type='LoadImageFromFileMono3D'),
-    dict(type='ResizeMono3D', scale=input_size, keep_ratio=False),
-    dict(type='GenerateCameraGroundPrior', stride=ground_map_stride),
-    dict(type='PackMonoGAEInputs', keys=['img']),
-]
+prior_step = dict(type='GenerateCameraGroundPrior', stride=ground_map_stride)
+# the base pipelines with the prior after the last augmentation (before packing)
+train_pipeline = _base_.train_pipeline
+assert train_pipeline[4]['type'] == 'GenerateGroundPlaneMap', train_pipeline[4]
+train_pipeline[4]['refined_cells_only'] = True
+train_pipeline.insert(-1, prior_step)
+test_pipeline = _base_.test_pipeline
+test_pipeline.insert(-1, prior_step)
 camera_ground_points = 'dair_v2x_i_camera_ground_points.pkl'  # relative to data_root
 train_dataloader = dict(dataset=dict(pipeline=train_pipeline,
                                      camera_ground_points=camera_ground_points))

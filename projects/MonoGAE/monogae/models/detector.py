@@ -346,8 +346,8 @@ class MonoGAE(Base3DDetector):
     def ground_prior_planes(self, batch_data_samples: Optional[List],
                             like: Tensor) -> Optional[Tensor]:
         """(B, 4) unit-normal calibrated planes of the network inputs (``denorm``) when
-        ``ground_prior='denorm'``, (B, 4, Hg, Wg) camera ground maps when
-        ``'camera_map'``, else None."""
+        ``ground_prior='denorm'``, the B camera ground maps (4, Hg_i, Wg_i) when
+        ``'camera_map'`` (the ground module pads them to its grid), else None."""
         if self.ground_prior is None:
             return None
         if self.ground_prior == 'camera_map':
@@ -377,7 +377,7 @@ class MonoGAE(Base3DDetector):
         return planes / planes[:, :3].norm(dim=1, keepdim=True).clamp(min=1e-6)
 
     def _camera_prior_maps(self, batch_data_samples: Optional[List], like: Tensor
-                           ) -> Tensor:
+                           ) -> List[Tensor]:
         if batch_data_samples is None:
             raise ValueError("MonoGAE(ground_prior='camera_map') needs the data samples' "
                              'ground_prior_map')
@@ -389,14 +389,8 @@ class MonoGAE(Base3DDetector):
                                "ground_prior='camera_map' needs data_sample.ground_prior_map "
                                '(GenerateCameraGroundPrior in the pipeline, after the '
                                'augmentations)')
-            maps.append(m)
-        shapes = {tuple(m.shape) for m in maps}
-        if len(shapes) > 1:  # frames of different sizes: pad to the largest grid
-            h = max(m.shape[1] for m in maps)
-            w = max(m.shape[2] for m in maps)
-            maps = [F.pad(m[None], (0, w - m.shape[2], 0, h - m.shape[1]),
-                          mode='replicate')[0] for m in maps]
-        return torch.stack(maps).to(device=like.device, dtype=like.dtype)
+            maps.append(torch.as_tensor(m).to(device=like.device, dtype=like.dtype))
+        return maps
 
     def forward_ground(self, mlvl_feats: Tuple[Tensor, ...],
                        mask: Optional[Tensor] = None,

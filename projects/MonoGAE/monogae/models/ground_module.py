@@ -19,7 +19,7 @@ Ablation switches: ``with_conv`` (step 2 off: f_G = fused features),
 (step 4 off: no ground map, no loss).
 """
 import copy
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -165,14 +165,16 @@ class GroundFeatureModule(BaseModule):
 
     def forward(self, mlvl_feats: Sequence[Tensor],
                 mask: Optional[Tensor] = None,
-                prior: Optional[Tensor] = None) -> Dict[str, Optional[Tensor]]:
+                prior: Union[Tensor, Sequence[Tensor], None] = None
+                ) -> Dict[str, Optional[Tensor]]:
         """Args:
             mlvl_feats: neck outputs, each (B, C_in, H_l, W_l).
             mask: (B, Hg, Wg) bool padding mask of the fuse level (True = padding) or None.
             prior: (B, C) per-frame prior of the map (e.g. the calibrated plane
-                ``denorm`` for the plane representations), or (B, C, h, w) per cell
-                (the camera ground map; ``h, w`` at most the grid's, a smaller frame's
-                map is padded with its edge cells): the map is then
+                ``denorm`` for the plane representations), or per cell (the camera
+                ground map) a (B, C, h, w) tensor or B maps (C, h_i, w_i) (each at
+                most the grid's size; a map smaller than the grid is padded once with
+                its edge cells): the map is then
                 ``prior + raw * map_scale`` (a residual on the prior) instead of
                 ``map_offset + raw * map_scale``.
 
@@ -197,15 +199,8 @@ class GroundFeatureModule(BaseModule):
         ground_map = None
         if self.with_ground_predictor:
             raw = self.pred_out(self.predictor(feat))
-            if prior is not None and prior.dim() == 4:
-                ph, pw = prior.shape[-2:]
-                if prior.shape[:2] != (b, self.out_channels) or ph > h or pw > w:
-                    raise ValueError(f'GroundFeatureModule: a prior map must be ({b}, '
-                                     f'{self.out_channels}, <= {h}, <= {w}), got '
-                                     f'{tuple(prior.shape)}')
-                # a frame smaller than the batch grid: its edge cells carry on
-                offset = F.pad(prior.to(raw.dtype), (0, w - pw, 0, h - ph), mode='replicate') \
-                    if (ph, pw) != (h, w) else prior.to(raw.dtype)
+            if prior is not None and (not torch.is_tensor(prior) or prior.dim() == 4):
+                offset = self._prior_maps(prior, b, h, w, raw)
             elif prior is not None:
                 if prior.shape != (b, self.out_channels):
                     raise ValueError(f'GroundFeatureModule: prior must be ({b}, '
@@ -216,6 +211,28 @@ class GroundFeatureModule(BaseModule):
             ground_map = raw * self.map_scale.view(1, -1, 1, 1) + offset
         return dict(ground_feat=feat, ground_embed=embed, ground_pos=pos,
                     ground_mask=flat_mask, ground_map=ground_map)
+
+    def _prior_maps(self, prior: Union[Tensor, Sequence[Tensor]], b: int, h: int, w: int,
+                    like: Tensor) -> Tensor:
+        """Per-cell priors -> (B, C, h, w) on the grid: a frame's map smaller than the
+        grid (an image padded to a larger batch) continues with its edge cells."""
+        maps = list(prior)
+        if len(maps) != b:
+            raise ValueError(f'GroundFeatureModule: {len(maps)} prior maps for a batch of '
+                             f'{b}')
+        out = []
+        for i, m in enumerate(maps):
+            if m.dim() != 3 or m.shape[0] != self.out_channels or m.shape[1] > h or \
+                    m.shape[2] > w:
+                raise ValueError(f'GroundFeatureModule: prior map {i} must be '
+                                 f'({self.out_channels}, <= {h}, <= {w}), got '
+                                 f'{tuple(m.shape)}')
+            m = m.to(device=like.device, dtype=like.dtype)
+            if m.shape[1:] != (h, w):
+                m = F.pad(m[None], (0, w - m.shape[2], 0, h - m.shape[1]),
+                          mode='replicate')[0]
+            out.append(m)
+        return torch.stack(out)
 
     def get_targets(self, batch_data_samples: List, shape: Tuple[int, int],
                     device) -> Tuple[Tensor, Tensor]:

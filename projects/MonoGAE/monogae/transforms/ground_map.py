@@ -1,6 +1,7 @@
 """``GenerateGroundPlaneMap``: ground-map targets for a sample."""
+import hashlib
 import logging
-from collections import Counter
+from collections import Counter, OrderedDict
 
 import numpy as np
 from mmcv.transforms import BaseTransform
@@ -154,17 +155,49 @@ class GenerateCameraGroundPrior(BaseTransform):
         stride: grid stride in input pixels (the ground module's, as the targets').
         max_normal_angle, collinear_tol, min_depth: triangle checks of
             :func:`monogae.ground.refined_ground_map`.
+        cache_size: maps kept per worker (least recently used out), keyed by their
+            inputs (intrinsics, plane, points, input size): the frames of one camera
+            share one map at test time, and a training frame without camera
+            perturbation has one per flip state; 0 turns the cache off.  (One map's
+            triangulation of a camera's ~1000 points costs about 20 ms.)
     """
 
     def __init__(self, stride: int = 16, max_normal_angle: float = 15.0,
-                 collinear_tol: float = 0.01, min_depth: float = 0.1) -> None:
+                 collinear_tol: float = 0.01, min_depth: float = 0.1,
+                 cache_size: int = 1024) -> None:
         if int(stride) != stride or stride <= 0:
             raise ValueError(f'stride: must be a positive integer, got {stride!r}')
         self.stride = int(stride)
         self.max_normal_angle = float(max_normal_angle)
         self.collinear_tol = float(collinear_tol)
         self.min_depth = float(min_depth)
+        self.cache_size = int(cache_size)
+        self._cache = OrderedDict()
         self.totals = Counter()
+
+    def _map(self, cam2img: np.ndarray, plane: np.ndarray, pts: np.ndarray, hw):
+        key = None
+        if self.cache_size > 0:
+            h = hashlib.blake2b(digest_size=16)
+            for a in (cam2img, plane, pts, np.asarray(hw, np.int64)):
+                a = np.ascontiguousarray(a)
+                h.update(str(a.shape).encode())
+                h.update(a.tobytes())
+            key = h.digest()
+            hit = self._cache.get(key)
+            if hit is not None:
+                self._cache.move_to_end(key)
+                self.totals['cache_hits'] += 1
+                return hit[0].copy(), hit[1]
+        gmap, refined = camera_ground_map(
+            cam2img, plane, pts, hw, self.stride, max_normal_angle=self.max_normal_angle,
+            collinear_tol=self.collinear_tol, min_depth=self.min_depth)
+        gmap = np.ascontiguousarray(gmap, dtype=np.float32)
+        if key is not None:
+            self._cache[key] = (gmap.copy(), bool(refined.any()))
+            if len(self._cache) > self.cache_size:
+                self._cache.popitem(last=False)
+        return gmap, bool(refined.any())
 
     def transform(self, results: dict) -> dict:
         if 'ground_points' not in results:
@@ -172,17 +205,17 @@ class GenerateCameraGroundPrior(BaseTransform):
                            'GenerateCameraGroundPrior needs the dataset option '
                            'camera_ground_points (the file tools/create_data.py writes)')
         pts = np.asarray(results['ground_points'], np.float64).reshape(-1, 3)
-        gmap, refined = camera_ground_map(
-            get_cam2img(results), get_plane(results), pts, input_hw(results), self.stride,
-            max_normal_angle=self.max_normal_angle, collinear_tol=self.collinear_tol,
-            min_depth=self.min_depth)
+        gmap, refined = self._map(np.asarray(get_cam2img(results), np.float64),
+                                  np.asarray(get_plane(results), np.float64), pts,
+                                  tuple(int(v) for v in input_hw(results)))
         self.totals['frames'] += 1
-        if not refined.any():
+        if not refined:
             self.totals['calibrated_plane_only'] += 1
-        results['ground_prior_map'] = np.ascontiguousarray(gmap, dtype=np.float32)
+        results['ground_prior_map'] = gmap
         return results
 
     def __repr__(self) -> str:
         return (f'{self.__class__.__name__}(stride={self.stride}, '
                 f'max_normal_angle={self.max_normal_angle}, '
-                f'collinear_tol={self.collinear_tol}, min_depth={self.min_depth})')
+                f'collinear_tol={self.collinear_tol}, min_depth={self.min_depth}, '
+                f'cache_size={self.cache_size})')
