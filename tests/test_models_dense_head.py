@@ -395,26 +395,38 @@ def test_keypoint_targets_are_the_projected_corners_around_the_centre():
     assert e_kpt.shape == (0, 16) and e_valid.shape == (0, 8)
 
 
-def test_keypoints_are_predicted_refined_and_trained_by_both_heads():
-    """with_keypoints: the dense head and every decoder layer predict 16 keypoint
-    offsets (the decoder's as residuals on the dense ones with refine_proposals), and
-    both are trained (enc.loss_kpt, loss_kpt, d0.loss_kpt); the decoded boxes do not
-    change."""
+def _keypoint_model(depth_from_corners=False):
+    """The small model with refine_proposals and with_keypoints (plane-map ground
+    candidate, calibrated-plane prior)."""
     cfg = copy.deepcopy(Config.fromfile(SMALL).model)
     cfg.num_queries = 20
     cfg.bbox_head.depth_from_ground = 'pred'
     cfg.bbox_head.refine_proposals = True
     cfg.bbox_head.with_keypoints = True
+    cfg.bbox_head.depth_from_corners = depth_from_corners
     cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
     cfg.ground_prior = 'denorm'
     torch.manual_seed(0)
     model = MODELS.build(cfg)
     model.init_weights()
-    assert model.proposal_head.num_keypoints == 16
-    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    return model
+
+
+def _train_losses(model, batch):
     model.train()
     data = model.data_preprocessor(copy.deepcopy(batch), True)
-    losses = model.loss(data['inputs'], data['data_samples'])
+    return model.loss(data['inputs'], data['data_samples'])
+
+
+def test_keypoints_are_predicted_refined_and_trained_by_both_heads():
+    """with_keypoints: the dense head and every decoder layer predict 16 keypoint
+    offsets (the decoder's as residuals on the dense ones with refine_proposals), and
+    both are trained (enc.loss_kpt, loss_kpt, d0.loss_kpt); the decoded boxes do not
+    change."""
+    model = _keypoint_model()
+    assert model.proposal_head.num_keypoints == 16
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    losses = _train_losses(model, batch)
     for key in ('enc.loss_kpt', 'loss_kpt', 'd0.loss_kpt'):
         assert key in losses and torch.isfinite(losses[key]) and losses[key] > 0, key
     total = sum(v for k, v in losses.items() if 'loss' in k)
@@ -473,28 +485,13 @@ def test_scene_depth_targets_ground_and_nearest_box_and_training():
     assert model.proposal_head.out_conv.weight.grad[-1].abs().sum() > 0
 
 
-def _corner_model(depth_from_corners=True):
-    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
-    cfg.num_queries = 20
-    cfg.bbox_head.depth_from_ground = 'pred'
-    cfg.bbox_head.refine_proposals = True
-    cfg.bbox_head.with_keypoints = True
-    cfg.bbox_head.depth_from_corners = depth_from_corners
-    cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
-    cfg.ground_prior = 'denorm'
-    torch.manual_seed(0)
-    model = MODELS.build(cfg)
-    model.init_weights()
-    return model
-
-
 def test_corner_ground_depth_is_exact_for_true_corners_on_a_pitched_plane():
     """corner_ground_depth: the rays of the 4 true bottom corners (keypoints 2, 3, 6,
     7) meet a pitched, rolled ground plane at the box's bottom corners; their mean's z
     is the gravity centre's depth (camera boxes are upright in the camera's y)."""
     from mmdet3d.structures import CameraInstance3DBoxes, points_cam2img
     from monogae.models.head import keypoint_targets
-    model = _corner_model(depth_from_corners=False)
+    model = _keypoint_model(depth_from_corners=False)
     head = model.bbox_head
     cam = torch.tensor([[400.0, 0, 240, 0], [0, 400.0, 144, 0], [0, 0, 1, 0],
                         [0, 0, 0, 1]])
@@ -535,19 +532,18 @@ def test_depth_from_corners_is_a_trained_third_candidate_of_both_heads():
     (the corners' log-sigma), the corner candidate is fused and trained
     (enc.loss_depth_corners, loss_depth_corners); predictions report depth_corners;
     without the option the candidate is only reported at test time."""
-    model = _corner_model()
+    model = _keypoint_model(depth_from_corners=True)
     assert model.proposal_head.num_depth_outputs == 4
     assert model.bbox_head.num_depth_outputs == 4
     batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
-    model.train()
-    data = model.data_preprocessor(copy.deepcopy(batch), True)
-    losses = model.loss(data['inputs'], data['data_samples'])
+    losses = _train_losses(model, batch)
     for key in ('enc.loss_depth_corners', 'loss_depth_corners', 'd0.loss_depth_corners'):
         assert key in losses and torch.isfinite(losses[key]), key
     sum(v for k, v in losses.items() if 'loss' in k).backward()
     w = model.bbox_head.depth_branches[-1].layers[-1].weight.grad
     assert w is not None and w[3].abs().sum() > 0  # the corners' log-sigma learns
     model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
     with torch.no_grad():
         res = model.predict(data['inputs'], data['data_samples'])
     assert all(hasattr(r.pred_instances_3d, 'depth_corners') for r in res)
@@ -557,11 +553,9 @@ def test_depth_from_corners_is_a_trained_third_candidate_of_both_heads():
     hi = torch.maximum(torch.maximum(r.depth_direct, r.depth_ground), r.depth_corners)
     z = r.bboxes_3d.gravity_center[:, 2]
     assert ((z >= lo - 1e-3) & (z <= hi + 1e-3)).all()
-    plain = _corner_model(depth_from_corners=False)
+    plain = _keypoint_model(depth_from_corners=False)
     assert plain.proposal_head.num_depth_outputs == 3
-    plain.train()
-    data = plain.data_preprocessor(copy.deepcopy(batch), True)
-    assert not any('corners' in k for k in plain.loss(data['inputs'], data['data_samples']))
+    assert not any('corners' in k for k in _train_losses(plain, batch))
     plain.eval()
     with torch.no_grad():
         res = plain.predict(data['inputs'], data['data_samples'])
