@@ -1,7 +1,7 @@
 # Small MonoGAE for CPU training on the synthetic DAIR-V2X-I-format data
 # (tools/make_synthetic.py + tools/create_data.py -> data/synthetic_dair/).  Same structure
 # as monogae_r50.py; only sizes (ResNet-18 without ImageNet init, 128 channels, 4 heads,
-# 2 points, 50 queries, 2/1/2 blocks; input size from the dataset base) and the schedule
+# 2 points, 50 queries, 2/1/2 blocks; a 320x192 input, see below) and the schedule
 # differ.
 _base_ = [
     './_base_/datasets/synthetic_dair_mono3d.py',
@@ -41,6 +41,24 @@ model = dict(
 # 2-core CPU, and better after the same epochs (docs/learning.md, rows H and J:
 # Car AP2D 28.4 / 40.2 / 49.3 at batch 8 / 4 / 2; the paper: batch 8 on a GPU)
 train_dataloader = dict(batch_size=2)
+
+# network input 320x192 (the images are 480x270): a training step costs about half of
+# one at 480x288 on a 2-core CPU, and twice the steps at 320x192 learn about as much as
+# the steps at 480x288 in 80 % of the time (docs/learning.md, rows R320_12e: Car AP3D
+# 10.90 / 8.30 for two training seeds after 2400 steps at 320x192 in 1194 / 1279 s
+# against 12.87 / 8.25 after 1200 steps at 480x288, 1545 s; the main job trains 12
+# epochs).  Every camera parameter follows the resize (ResizeMono3D scales cam2img);
+# predictions are mapped back to the original image.
+input_size = (320, 192)
+train_pipeline = _base_.train_pipeline
+assert train_pipeline[2]['type'] == 'ResizeMono3D', train_pipeline[2]
+train_pipeline[2]['scale'] = input_size
+test_pipeline = _base_.test_pipeline
+assert test_pipeline[1]['type'] == 'ResizeMono3D', test_pipeline[1]
+test_pipeline[1]['scale'] = input_size
+train_dataloader = dict(batch_size=2, dataset=dict(pipeline=train_pipeline))
+val_dataloader = dict(dataset=dict(pipeline=test_pipeline))
+test_dataloader = val_dataloader
 
 # short CPU schedule: higher lr, 60 epochs, decay at 40 and 52
 max_epochs = 60

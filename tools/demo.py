@@ -30,7 +30,7 @@ CONFIG = osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py')
 
 # (train frames, val frames, epochs, image scale) of the two variants
 VARIANTS = {
-    'default': dict(frames=400, val_frames=100, epochs=6, scale=0.25, val_interval=2),
+    'default': dict(frames=400, val_frames=100, epochs=12, scale=0.25, val_interval=4),
     'quick': dict(frames=16, val_frames=6, epochs=1, scale=0.25, val_interval=None),
 }
 
