@@ -197,3 +197,27 @@ def test_procs_split_the_batch_and_launch_torchrun(tmp_path, monkeypatch):
     assert not any(o.startswith('train_dataloader.batch_size=') for o in cmd)
     with pytest.raises(SystemExit, match='split evenly'):
         demo.main(base + ['--procs', '3'])
+
+
+def test_synthetic_configs_input_sizes():
+    """The small config trains and tests at 320x192 (its experiment variants too); the
+    480x288 variant sets both pipelines back; nothing else of the pipelines changes."""
+    from mmengine.config import Config
+
+    def sizes(path):
+        cfg = Config.fromfile(osp.join(ROOT, 'configs', *path))
+        return cfg, {k: [s['scale'] for s in cfg[k].dataset.pipeline
+                         if s['type'] == 'ResizeMono3D']
+                     for k in ('train_dataloader', 'val_dataloader', 'test_dataloader')}
+    small, got = sizes(['monogae_r18_synthetic.py'])
+    assert got == {k: [(320, 192)] for k in got}
+    assert small.train_dataloader.batch_size == 2
+    big, got = sizes(['experiments', 'r18_synthetic_480x288.py'])
+    assert got == {k: [(480, 288)] for k in got}
+    for key in ('train_dataloader', 'test_dataloader'):
+        a, b = small[key].dataset.pipeline, big[key].dataset.pipeline
+        assert [s['type'] for s in a] == [s['type'] for s in b]
+    prior, got = sizes(['experiments', 'r18_synthetic_camera_prior.py'])
+    assert got == {k: [(320, 192)] for k in got}
+    assert [s['type'] for s in prior.test_dataloader.dataset.pipeline][-2:] == [
+        'GenerateCameraGroundPrior', 'PackMonoGAEInputs']
