@@ -395,7 +395,7 @@ def test_keypoint_targets_are_the_projected_corners_around_the_centre():
     assert e_kpt.shape == (0, 16) and e_valid.shape == (0, 8)
 
 
-def _keypoint_model(depth_from_corners=False):
+def _keypoint_model(depth_from_corners=False, **head):
     """The small model with refine_proposals and with_keypoints (plane-map ground
     candidate, calibrated-plane prior)."""
     cfg = copy.deepcopy(Config.fromfile(SMALL).model)
@@ -404,6 +404,7 @@ def _keypoint_model(depth_from_corners=False):
     cfg.bbox_head.refine_proposals = True
     cfg.bbox_head.with_keypoints = True
     cfg.bbox_head.depth_from_corners = depth_from_corners
+    cfg.bbox_head.update(head)
     cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
     cfg.ground_prior = 'denorm'
     torch.manual_seed(0)
@@ -549,8 +550,9 @@ def test_depth_from_corners_is_a_trained_third_candidate_of_both_heads():
     assert all(hasattr(r.pred_instances_3d, 'depth_corners') for r in res)
     # the fused depth lies between the candidates
     r = res[0].pred_instances_3d
-    lo = torch.minimum(torch.minimum(r.depth_direct, r.depth_ground), r.depth_corners)
-    hi = torch.maximum(torch.maximum(r.depth_direct, r.depth_ground), r.depth_corners)
+    # (fmin / fmax: a candidate whose ray misses the plane is NaN and not fused)
+    lo = torch.fmin(torch.fmin(r.depth_direct, r.depth_ground), r.depth_corners)
+    hi = torch.fmax(torch.fmax(r.depth_direct, r.depth_ground), r.depth_corners)
     z = r.bboxes_3d.gravity_center[:, 2]
     assert ((z >= lo - 1e-3) & (z <= hi + 1e-3)).all()
     plain = _keypoint_model(depth_from_corners=False)
@@ -564,3 +566,83 @@ def test_depth_from_corners_is_a_trained_third_candidate_of_both_heads():
         bad = copy.deepcopy(Config.fromfile(SMALL).model)
         bad.bbox_head.depth_from_corners = True
         MODELS.build(bad)
+
+
+def test_reported_corner_depth_is_computed_for_kept_predictions_only():
+    """Without depth_from_corners the corners' candidate is not computed for every
+    query and dense cell (the test-time hot path): predict_by_feat computes it for
+    the kept predictions, equal to corner_ground_depth of their centres and
+    keypoints, and NaN where a bottom corner's ray misses the plane."""
+    model = _keypoint_model(depth_from_corners=False)
+    head = model.bbox_head
+    head.test_cfg.update(score_thr=0.0, max_per_img=10)  # an untrained model's scores
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    seen = {}
+    orig = head.predict_by_feat
+
+    def spy(outs, metas, rescale=True, ground_map=None):
+        seen.update(outs=outs, metas=metas, ground_map=ground_map)
+        return orig(outs, metas, rescale=rescale, ground_map=ground_map)
+
+    head.predict_by_feat = spy
+    with torch.no_grad():
+        res = model.predict(data['inputs'], data['data_samples'])
+    outs, metas, gmap = seen['outs'], seen['metas'], seen['ground_map']
+    assert 'depth_corners' not in outs and 'kpt' in outs and gmap is not None
+    with torch.no_grad():
+        full, ok = head.corner_ground_depth(outs['center'][None], outs['kpt'][None],
+                                            metas, gmap)
+    full = full[0].masked_fill(~ok[0], float('nan'))
+    for b, r in enumerate(res):
+        p = r.pred_instances_3d
+        assert len(p.query_index) > 0
+        torch.testing.assert_close(p.depth_corners, full[b, p.query_index],
+                                   equal_nan=True)
+    # a query whose bottom corners point at the image's top row (above the horizon
+    # of the fake cameras): its rays miss the ground, its candidate is NaN, not 0
+    outs = {k: v.clone() for k, v in outs.items()}
+    q0 = int(res[0].pred_instances_3d.query_index[0])
+    kpt = outs['kpt'][0, q0].reshape(8, 2)
+    kpt[:, 1] = -outs['center'][0, q0, 1]
+    outs['kpt'][0, q0] = kpt.reshape(-1)
+    r3, _ = head.predict_by_feat(outs, metas, ground_map=gmap)
+    k = (r3[0].query_index == q0).nonzero()[0, 0]
+    assert torch.isnan(r3[0].depth_corners[k])
+    assert torch.isfinite(r3[0].depth_direct).all()
+
+
+def test_center_weights_by_depth_weigh_far_objects_by_their_metric_cost():
+    """(z / z0) ** p per axis, z0 ** p the mean of z ** p: mean 1 per axis (the loss
+    keeps its scale), v (p = 2) grows with the square of the depth, clipped."""
+    from monogae.models.head import center_weights_by_depth
+    z = torch.tensor([20.0, 40.0, 60.0])
+    w = center_weights_by_depth(z, (1, 2))
+    assert w.shape == (3, 2)
+    torch.testing.assert_close(w.mean(0), torch.ones(2))
+    torch.testing.assert_close(w[:, 0], z / z.mean())
+    torch.testing.assert_close(w[2, 1] / w[0, 1], torch.tensor(9.0))
+    torch.testing.assert_close(center_weights_by_depth(z, (0, 0)), torch.ones(3, 2))
+    w = center_weights_by_depth(torch.tensor([1.0, 100.0, 100.0]), (1, 2))
+    assert float(w.min()) == pytest.approx(0.2) and float(w.max()) <= 5.0
+    assert center_weights_by_depth(torch.zeros(0), (1, 2)).shape == (0, 2)
+
+
+def test_center_depth_weighting_changes_only_the_centre_losses_of_both_heads():
+    """center_depth_weighting: exponents (0, 0) give the unweighted losses exactly;
+    (1, 2) change the projected centre's losses (decoder layers and dense head) and
+    nothing else; a bad value is refused."""
+    batch = make_fake_batch(2, HW, num_objects=(3, 2), seed=5)
+    base = _train_losses(_keypoint_model(), batch)
+    same = _train_losses(_keypoint_model(center_depth_weighting=(0, 0)), batch)
+    weighted = _train_losses(_keypoint_model(center_depth_weighting=(1, 2)), batch)
+    for k, v in base.items():
+        torch.testing.assert_close(same[k], v)
+        if k.endswith('loss_center'):
+            assert not torch.allclose(weighted[k], v), k
+        else:
+            torch.testing.assert_close(weighted[k], v)
+    assert {'loss_center', 'd0.loss_center', 'enc.loss_center'} <= set(base)
+    with pytest.raises(ValueError, match='center_depth_weighting'):
+        _keypoint_model(center_depth_weighting=(1.0,))

@@ -521,7 +521,8 @@ class MonoGAE(Base3DDetector):
         if dense is not None and (self.test_cfg or {}).get('output', 'decoder') == 'dense':
             res3d, res2d = self.bbox_head.predict_by_feat(
                 self.proposal_head.predictions(dense),
-                [ds.metainfo for ds in batch_data_samples], rescale=rescale)
+                [ds.metainfo for ds in batch_data_samples], rescale=rescale,
+                ground_map=head_in.get('ground_map'))
         else:
             res3d, res2d = self.bbox_head.predict(**head_in,
                                                   batch_data_samples=batch_data_samples,

@@ -37,6 +37,7 @@ Test: top-k over (query, class) scores, score threshold, back-projection of the
 projected centre + depth with the input's ``cam2img``, ``ry`` from alpha, flip undone,
 2D boxes mapped to the original image through ``scale_factor`` (see ``coder.py``).
 """
+import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -53,7 +54,8 @@ from torch import Tensor, nn
 from .coder import (as_cam2img_tensor, bin_to_angle, boxes_to_original,
                     center_lrtb_to_xyxy, decode_boxes, depth_to_logit, encode_targets)
 
-__all__ = ['MonoGAEHead', 'threshold_scores', 'keypoint_targets']
+__all__ = ['MonoGAEHead', 'threshold_scores', 'keypoint_targets',
+           'center_weights_by_depth']
 
 
 def keypoint_targets(boxes_3d: Tensor, centers_2d: Tensor, cam2img: Tensor,
@@ -87,6 +89,25 @@ def keypoint_targets(boxes_3d: Tensor, centers_2d: Tensor, cam2img: Tensor,
     valid = valid.reshape(n, 8)
     off = torch.where(valid[..., None], off, torch.zeros_like(off))
     return off.reshape(n, 16), valid
+
+
+def center_weights_by_depth(depth: Tensor, exponents: Sequence[float],
+                            clip: Tuple[float, float] = (0.2, 5.0)) -> Tensor:
+    """Per-object weights (P, 2) of the projected centre's L1 loss from the objects'
+    true depths ``depth`` (P,) (metres): ``(z / z0) ** p`` for ``p`` = ``exponents``
+    (u, v), ``z0 ** p`` the mean of ``z ** p`` over the P objects (the loss keeps its
+    scale, redistributed over the objects), clipped to ``clip``.
+
+    A pixel of u moves an object sideways by ``z / f`` metres, a pixel of v moves its
+    ground-plane depth by about ``z**2 / (f h)`` (``h`` the camera's height above the
+    ground): exponents ``(1, 2)`` weigh each object's centre error by what it costs
+    in metres.  Empty input gives an empty (0, 2) tensor.
+    """
+    p = depth.new_tensor([float(e) for e in exponents])  # (2,)
+    if depth.numel() == 0:
+        return depth.new_zeros((0, 2))
+    zp = depth.clamp(min=0.5)[:, None] ** p[None]  # (P, 2)
+    return (zp / zp.mean(0, keepdim=True).clamp(min=1e-6)).clamp(*clip)
 
 
 def threshold_scores(instances) -> Tensor:
@@ -148,6 +169,11 @@ class MonoGAEHead(BaseModule):
             third depth candidate: the ground-plane depth of the 4 predicted bottom
             corners (:meth:`corner_ground_depth`), with its own log-variance and
             Laplacian loss, in the uncertainty-weighted ensemble.
+        center_depth_weighting (Sequence[float], optional): exponents ``(p_u, p_v)``
+            of per-object weights of the projected centre's loss by the object's true
+            depth (:func:`center_weights_by_depth`; ``(1, 2)``: each centre error
+            weighed by what it costs in metres, laterally and through the ground
+            plane), in this head and the dense head.  None: every object alike.
         loss_* (dict): loss configs (``loss_kpt``: the keypoints').
         train_cfg (dict): ``assigner``.
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
@@ -173,6 +199,7 @@ class MonoGAEHead(BaseModule):
                  refine_proposals: bool = False,
                  with_keypoints: bool = False,
                  depth_from_corners: bool = False,
+                 center_depth_weighting: Optional[Sequence[float]] = None,
                  loss_cls: dict = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0,
                                        alpha=0.25, loss_weight=2.0),
                  loss_bbox: dict = dict(type='mmdet.L1Loss', loss_weight=10.0),
@@ -205,6 +232,13 @@ class MonoGAEHead(BaseModule):
                                             depth_from_ground is not None):
             raise ValueError('depth_from_corners needs with_keypoints=True and a '
                              'depth_from_ground')
+        if center_depth_weighting is not None:
+            center_depth_weighting = tuple(float(e) for e in center_depth_weighting)
+            if len(center_depth_weighting) != 2 or not all(
+                    math.isfinite(e) for e in center_depth_weighting):
+                raise ValueError('center_depth_weighting must be two finite exponents '
+                                 f'(p_u, p_v), got {center_depth_weighting!r}')
+        self.center_depth_weighting = center_depth_weighting
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
         self.train_cfg.setdefault('assigner', _default_assigner())
@@ -470,9 +504,9 @@ class MonoGAEHead(BaseModule):
             res['depth_direct'], res['log_var_direct'] = res['depth'], res['depth_log_var']
             res['depth_ground'], res['log_var_ground'] = g_depth, ground_log_var
             res['ground_valid'] = valid
-            # the bottom corners' candidate: fused with depth_from_corners, else only
-            # reported at test time (the analysis tool's candidates)
-            if 'kpt' in res and (corners_log_var is not None or not self.training):
+            # the bottom corners' candidate, fused with depth_from_corners (otherwise
+            # predict_by_feat reports it for the selected predictions only)
+            if 'kpt' in res and corners_log_var is not None:
                 res['depth_corners'], res['corners_valid'] = self.corner_ground_depth(
                     res['center'].detach(), res['kpt'].detach(), batch_img_metas,
                     ground_map.detach() if ground_map is not None else None)
@@ -612,8 +646,12 @@ class MonoGAEHead(BaseModule):
                                                labels.reshape(-1), avg_factor=num_pos)
         sel = {key: v[b_idx, q_idx] for key, v in layer_out.items() if key != 'cls'}
         losses['loss_bbox'] = self.loss_bbox(sel['lrtb'], tgt['lrtb'], avg_factor=num_pos)
+        center_weight = None
+        if self.center_depth_weighting is not None:
+            center_weight = center_weights_by_depth(tgt['depth'],
+                                                    self.center_depth_weighting)
         losses['loss_center'] = self.loss_center(sel['center'], tgt['center'],
-                                                 avg_factor=num_pos)
+                                                 weight=center_weight, avg_factor=num_pos)
         wh = torch.stack([layer_out['cls'].new_tensor(
             [float(metas[b]['img_shape'][1]), float(metas[b]['img_shape'][0])])
             for b in range(bsz)])
@@ -678,16 +716,20 @@ class MonoGAEHead(BaseModule):
         outs = self(hidden_states, references, last_only=True, ground_map=ground_map,
                     batch_img_metas=metas, proposals=proposals)
         return self.predict_by_feat({k: v[-1] for k, v in outs.items()}, metas,
-                                    rescale=rescale)
+                                    rescale=rescale, ground_map=ground_map)
 
     def predict_by_feat(self, outs: Dict[str, Tensor], batch_img_metas: List[dict],
-                        rescale: bool = True
+                        rescale: bool = True, ground_map: Optional[Tensor] = None
                         ) -> Tuple[List[InstanceData], List[InstanceData]]:
         """Decode the last layer's predictions (tensors (B, Q, ...)).
 
         Returns per image ``InstanceData(bboxes_3d, scores_3d, labels_3d)`` (original
         camera when ``rescale``, else the network input's possibly flipped camera) and
         ``InstanceData(bboxes, scores, labels)`` (original image pixels when ``rescale``).
+        The 3D instances also hold the depth candidates (``depth_direct``,
+        ``depth_ground``, ``depth_corners``; NaN where a ray misses the plane): the
+        bottom corners' candidate of a keypoint model is computed here, for the kept
+        predictions only, from ``ground_map`` (B, 4, Hg, Wg) (or ``denorm``).
         """
         max_per_img = int(self.test_cfg.get('max_per_img', 50))
         score_thr = float(self.test_cfg.get('score_thr', 0.0))
@@ -742,10 +784,22 @@ class MonoGAEHead(BaseModule):
             r3.cls_scores = cls_scores
             r3.labels_3d = labels
             r3.depth_log_var = outs['depth_log_var'][b, q]
-            # the depth candidates (z of the gravity centre, metres; a flip keeps z)
-            for name in ('depth_direct', 'depth_ground', 'depth_corners'):
+            # the depth candidates (z of the gravity centre, metres; a flip keeps z;
+            # NaN where the candidate's ray misses the plane)
+            for name, valid in (('depth_direct', None), ('depth_ground', 'ground_valid'),
+                                ('depth_corners', 'corners_valid')):
                 if name in outs:
-                    setattr(r3, name, outs[name][b, q])
+                    v = outs[name][b, q]
+                    if valid in outs:
+                        v = v.masked_fill(~outs[valid][b, q], float('nan'))
+                    setattr(r3, name, v)
+            if 'kpt' in outs and 'depth_corners' not in outs and \
+                    self.depth_from_ground is not None:
+                gmap = ground_map[b:b + 1] if ground_map is not None else None
+                z, ok = self.corner_ground_depth(
+                    outs['center'][b, q][None, None], outs['kpt'][b, q][None, None],
+                    [meta], gmap)
+                r3.depth_corners = z[0, 0].masked_fill(~ok[0, 0], float('nan'))
             r3.query_index = q  # which decoder query each prediction comes from
             r2 = InstanceData()
             r2.bboxes = boxes2d
