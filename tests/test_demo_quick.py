@@ -15,13 +15,16 @@ def test_demo_quick_end_to_end(tmp_path):
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads((wd / 'summary.json').read_text())
-    assert set(summary['stage_seconds']) == {'synthetic data', 'convert', 'train', 'evaluate'}
+    assert set(summary['stage_seconds']) == {'synthetic data', 'convert', 'train', 'evaluate',
+                                             'evaluate_tta'}
     # the metric's own keys, for every class and difficulty
     for cls in ('Car', 'Pedestrian', 'Cyclist'):
         for diff in ('easy', 'moderate', 'hard'):
             key = next(k for k in summary['metrics']
                        if k.endswith(f'{cls}/AP3D_R40_{diff}@' + k.split('@')[-1]))
             assert 0.0 <= summary['metrics'][key] <= 100.0
+            # and the second evaluation, with flip test-time augmentation
+            assert 0.0 <= summary['metrics_tta'][key] <= 100.0
     assert osp.isfile(summary['paths']['checkpoint'])
     pngs = [f for _, _, fs in os.walk(summary['paths']['pictures']) for f in fs
             if f.endswith('.png')]
@@ -29,6 +32,8 @@ def test_demo_quick_end_to_end(tmp_path):
     assert {'boxes.png', 'bev.png', 'ground.png', 'attention.png'} <= kinds, kinds
     assert 'AP3D|R40' in proc.stdout and 'summary' in proc.stdout
     assert 'results (synthetic val split)' in proc.stdout
+    assert 'with flip test-time augmentation' in proc.stdout
+    assert ' --tta ' in proc.stdout
     # evaluated with the config the training run wrote (the model it trained)
     assert f"tools/test.py {wd / 'train' / 'monogae_r18_synthetic.py'} " in proc.stdout
     assert summary['settings']['eval_split'] == 'val' and summary['settings']['epochs'] == 1

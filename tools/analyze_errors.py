@@ -57,6 +57,9 @@ def build_parser():
                    "level of the evaluator (e.g. moderate: GT valid at that level)")
     p.add_argument('--oracle-level', default='moderate',
                    help='difficulty level of the oracle AP (default moderate)')
+    p.add_argument('--tta', action='store_true',
+                   help='flip test-time augmentation (monogae.models.tta: the image and '
+                   'its mirror image, predictions merged)')
     p.add_argument('--device', default=None,
                    help="'cpu' or 'cuda' (default: cuda when available)")
     p.add_argument('--cfg-options', nargs='+', action=DictAction,
@@ -175,6 +178,11 @@ def run(args):
                   f'{[lv.name for lv in metric.levels]} (or use all)')
         protocol.stats_level = lv
     model = build_model(cfg, args.checkpoint, args.device)
+    if args.tta:
+        from monogae.models.tta import MonoGAETTAModel, flip_tta_pipeline
+        cfg.test_dataloader.dataset.pipeline = flip_tta_pipeline(
+            cfg.test_dataloader.dataset.pipeline)
+        model = MonoGAETTAModel(module=model).eval()
     dataloader = build_dataloader(cfg, args.max_frames)
     records = run_inference(model, dataloader, args.max_frames)
     if not records:

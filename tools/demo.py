@@ -53,6 +53,9 @@ def parse_args(argv=None):
                    help='train: evaluate on the training frames (overfitting check)')
     p.add_argument('--no-flip', action='store_true', help='train without the random flip')
     p.add_argument('--lr', type=float, default=None, help='override the learning rate')
+    p.add_argument('--no-tta', action='store_true',
+                   help='skip the second evaluation of the last checkpoint with flip '
+                        'test-time augmentation (tools/test.py --tta)')
     p.add_argument('--val-interval', type=int, default=None,
                    help='also validate every N epochs (AP against training length)')
     p.add_argument('--data-from', default=None,
@@ -287,7 +290,7 @@ def main(argv=None):
     t_start = time.time()
     print(f'[demo] variant: {"quick" if args.quick else "default"} {v}; work dir {wd}')
 
-    st = Stages(total=4)
+    st = Stages(total=4 + (not args.no_tta))
     if args.data_from:
         raw, data = reuse_data(args.data_from, v, args.seed)
         print(f'[demo] stages 1-2 skipped: data of {args.data_from}')
@@ -352,6 +355,16 @@ def main(argv=None):
                         '--cfg-options'] + data_opts + args.cfg_options)
     with open(metrics_json) as f:
         metrics = json.load(f)
+    metrics_tta = None
+    if not args.no_tta:
+        # the same checkpoint on each image and its mirror image, predictions merged
+        # (monogae.models.tta); the learning curve stays that of the plain evaluations
+        tta_json = osp.join(test_dir + '_tta', 'metrics.json')
+        st.run('evaluate_tta', [py, 'tools/test.py', run_cfg, ckpt, '--tta', '--work-dir',
+                                test_dir + '_tta', '--metrics-json', tta_json,
+                                '--cfg-options'] + data_opts + args.cfg_options)
+        with open(tta_json) as f:
+            metrics_tta = json.load(f)
     curve = learning_curve(train_dir, iters_per_epoch, final=(e, metrics))
     curve_png = plot_learning_curve(
         curve, osp.join(wd, 'learning_curve.png'),
@@ -360,7 +373,8 @@ def main(argv=None):
               (f', training seed {train_seed}' if train_seed != args.seed else ''))
     pictures = sorted(glob.glob(osp.join(vis_dir, '**', '*.png'), recursive=True))
     summary = dict(variant='quick' if args.quick else 'default', settings=settings,
-                   metrics=metrics, learning_curve=curve, stage_seconds=st.times,
+                   metrics=metrics, metrics_tta=metrics_tta, learning_curve=curve,
+                   stage_seconds=st.times,
                    total_seconds=round(time.time() - t_start, 1),
                    paths=dict(work_dir=wd, raw_data=raw, info_files=data,
                               checkpoint=ckpt, train_log_dir=train_dir,
@@ -372,6 +386,10 @@ def main(argv=None):
     print(f'\n===== results (synthetic {args.eval_split} split) =====')
     print(results_table({k.split('/', 1)[-1] if k.startswith('Roadside/') else k: val
                          for k, val in metrics.items()}))
+    if metrics_tta is not None:
+        print('\n----- the same checkpoint with flip test-time augmentation (--tta) -----')
+        print(results_table({k.split('/', 1)[-1] if k.startswith('Roadside/') else k: val
+                             for k, val in metrics_tta.items()}))
     if curve:
         print('Car AP3D / AP2D |R40 moderate during training: ' + ', '.join(
             f'iter {c["iteration"]} ({c["train_seconds"]:.0f} s): '

@@ -40,6 +40,9 @@ def parse_args(argv=None):
     parser.add_argument('--robustness', nargs='?', type=float, const=1.0, default=None,
                         help='run the robustness protocol (roll only, pitch only, both) '
                         'with this standard deviation in degrees (default 1.0)')
+    parser.add_argument('--tta', action='store_true',
+                        help='flip test-time augmentation (monogae.models.tta: the image '
+                        'and its mirror image, predictions merged)')
     parser.add_argument('--metrics-json', default=None,
                         help='also write the metrics (as the metric reports them) to this JSON')
     parser.add_argument('--cfg-options', nargs='+', action=DictAction,
@@ -76,6 +79,9 @@ def build_config(args):
     if why is not None:
         raise SystemExit(f'error: checkpoint {args.checkpoint}: {why}')
     cfg.load_from = args.checkpoint
+    if args.tta:
+        from monogae.models.tta import flip_tta_config
+        flip_tta_config(cfg)
     if args.show or args.show_dir:
         cfg = trigger_visualization_hook(cfg, args)
     return cfg

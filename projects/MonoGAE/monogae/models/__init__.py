@@ -11,6 +11,7 @@ from .layers import (EfficientMultiheadAttention, GroundCrossAttention, GroundEn
                      GroundGuidedDecoder, VisualEncoder, build_deformable_attention)
 from .losses import (Center2DL1Cost, GroundPlaneMapLoss, LaplacianDepthLoss,
                      MultiBinAngleLoss)
+from .tta import MonoGAETTAModel, flip_tta_config, flip_tta_pipeline, merge_views
 
 __all__ = [
     'MonoGAE', 'DenseProposalHead', 'GroundFeatureModule', 'VisualEncoder', 'GroundEncoder', 'GroundGuidedDecoder',
@@ -18,5 +19,6 @@ __all__ = [
     'LaplacianDepthLoss', 'GroundPlaneMapLoss', 'MultiBinAngleLoss', 'Center2DL1Cost',
     'build_deformable_attention', 'encode_targets', 'decode_boxes', 'boxes_to_original',
     'wrap_angle', 'alpha_to_ry', 'ry_to_alpha', 'angle_to_bin', 'bin_to_angle',
-    'depth_from_logit', 'depth_to_logit'
+    'depth_from_logit', 'depth_to_logit', 'MonoGAETTAModel', 'flip_tta_config',
+    'flip_tta_pipeline', 'merge_views'
 ]
