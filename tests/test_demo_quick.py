@@ -226,3 +226,12 @@ def test_synthetic_configs_input_sizes():
     assert got == {k: [(320, 192)] for k in got}
     assert [s['type'] for s in prior.test_dataloader.dataset.pipeline][-2:] == [
         'GenerateCameraGroundPrior', 'PackMonoGAEInputs']
+
+
+def test_tta_stage_is_skipped_without_tta_or_flip():
+    """The second evaluation (flip TTA) runs by default, not with --no-tta, and not for
+    a model trained with --no-flip (it never saw mirror images)."""
+    demo = _demo_tool()
+    assert demo.with_tta_stage(demo.parse_args([]))
+    assert not demo.with_tta_stage(demo.parse_args(['--no-tta']))
+    assert not demo.with_tta_stage(demo.parse_args(['--no-flip']))

@@ -55,7 +55,9 @@ def parse_args(argv=None):
     p.add_argument('--lr', type=float, default=None, help='override the learning rate')
     p.add_argument('--no-tta', action='store_true',
                    help='skip the second evaluation of the last checkpoint with flip '
-                        'test-time augmentation (tools/test.py --tta)')
+                        'test-time augmentation (tools/test.py --tta; also skipped with '
+                        '--no-flip: a model trained without flips has not seen the '
+                        'mirror image)')
     p.add_argument('--val-interval', type=int, default=None,
                    help='also validate every N epochs (AP against training length)')
     p.add_argument('--data-from', default=None,
@@ -71,6 +73,14 @@ def parse_args(argv=None):
     p.add_argument('--cfg-options', nargs='+', default=[],
                    help='extra config overrides (key=value) for training and evaluation')
     return p.parse_args(argv)
+
+
+def with_tta_stage(args) -> bool:
+    """Whether the main job evaluates its last checkpoint a second time with flip
+    test-time augmentation: not with ``--no-tta``, nor for a model trained without
+    the random flip (``--no-flip``: its mirror-image view is out of its training
+    distribution; measured on the overfit check: Car AP3D 66.08 -> 6.59 with it)."""
+    return not (args.no_tta or args.no_flip)
 
 
 def data_root_options(data_root, ann_prefix='dair_v2x_i_infos', eval_split='val'):
@@ -290,7 +300,7 @@ def main(argv=None):
     t_start = time.time()
     print(f'[demo] variant: {"quick" if args.quick else "default"} {v}; work dir {wd}')
 
-    st = Stages(total=4 + (not args.no_tta))
+    st = Stages(total=4 + with_tta_stage(args))
     if args.data_from:
         raw, data = reuse_data(args.data_from, v, args.seed)
         print(f'[demo] stages 1-2 skipped: data of {args.data_from}')
@@ -356,7 +366,7 @@ def main(argv=None):
     with open(metrics_json) as f:
         metrics = json.load(f)
     metrics_tta = None
-    if not args.no_tta:
+    if with_tta_stage(args):
         # the same checkpoint on each image and its mirror image, predictions merged
         # (monogae.models.tta); the learning curve stays that of the plain evaluations
         tta_json = osp.join(test_dir + '_tta', 'metrics.json')
