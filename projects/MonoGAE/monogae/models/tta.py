@@ -30,6 +30,7 @@ import math
 from typing import List, Optional, Sequence
 
 import torch
+from mmdet.structures.bbox import bbox_overlaps
 from mmdet3d.registry import MODELS
 from mmdet3d.structures import CameraInstance3DBoxes
 from mmengine.model import BaseTTAModel
@@ -81,16 +82,6 @@ def flip_tta_config(cfg, iou_thr: float = 0.5):
     return cfg
 
 
-def _iou_2d(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(N, 4) x (M, 4) x1y1x2y2 -> (N, M) IoU."""
-    lt = torch.maximum(a[:, None, :2], b[None, :, :2])
-    rb = torch.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = (rb - lt).clamp(min=0).prod(-1)
-    area_a = (a[:, 2:] - a[:, :2]).clamp(min=0).prod(-1)
-    area_b = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(-1)
-    return inter / (area_a[:, None] + area_b[None] - inter).clamp(min=1e-6)
-
-
 def _match(ref: InstanceData, ref2d: InstanceData, other: InstanceData,
            other2d: InstanceData, iou_thr: float) -> torch.Tensor:
     """(N,) index into ``other`` of each ``ref`` prediction's match, -1 if none
@@ -99,7 +90,7 @@ def _match(ref: InstanceData, ref2d: InstanceData, other: InstanceData,
     out = torch.full((n,), -1, dtype=torch.long)
     if n == 0 or m == 0:
         return out
-    iou = _iou_2d(ref2d.bboxes.float(), other2d.bboxes.float())
+    iou = bbox_overlaps(ref2d.bboxes.float(), other2d.bboxes.float())
     iou = iou.masked_fill(ref.labels_3d[:, None] != other.labels_3d[None], -1.0)
     taken = torch.zeros(m, dtype=torch.bool)
     for i in torch.argsort(ref.scores_3d, descending=True).tolist():
