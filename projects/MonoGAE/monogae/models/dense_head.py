@@ -270,6 +270,79 @@ class DenseProposalHead(BaseModule):
                     reference_points=ref, reference_lrtb=lrtb, query_index=idx,
                     proposals=proposals)
 
+    def denoising_queries(self, dense: Dict[str, Tensor], gts: List[Dict[str, Tensor]],
+                          metas: List[dict], num_groups: int = 1, center_noise: float = 0.4,
+                          extent_noise: float = 0.4,
+                          generator: Optional[torch.Generator] = None
+                          ) -> Optional[Dict[str, Tensor]]:
+        """Denoising queries of the batch's ground truth (``monogae.models.denoising``),
+        made like the selected proposals of :meth:`select_queries`.
+
+        Args:
+            dense: :meth:`forward`'s outputs.
+            gts: encoded targets per image (``MonoGAEHead._collect_gt``).
+            metas: the images' metainfo (``img_shape``).
+        Returns:
+            None when the batch has no object, else ``query``, ``query_pos`` (B, D, C),
+            ``reference_points`` (B, D, 2), ``reference_lrtb`` (B, D, 4),
+            ``proposals`` (dict of (B, D, ...)), ``group_size`` (int, D = num_groups *
+            group_size) and the fixed assignment ``b_idx``, ``q_idx`` (index into the
+            D denoising queries), ``g_idx`` (each (P,)).
+        """
+        from .denoising import noised_references
+        counts = [len(g['labels']) for g in gts]
+        size = max(counts) if counts else 0
+        if size == 0:
+            return None
+        h, w = dense['grid']
+        sx, sy = dense['stride']
+        feat = dense['feat']
+        device, dtype = feat.device, feat.dtype
+        refs, lrtbs, cells, b_idx, q_idx, g_idx = [], [], [], [], [], []
+        d = num_groups * size
+        slot = torch.arange(d, device=device)
+        for b, gt in enumerate(gts):
+            n = counts[b]
+            if n:
+                gi = slot % size % n  # each group: the objects, repeated cyclically
+                c, e = noised_references(gt['center'].to(device, dtype)[gi],
+                                         gt['lrtb'].to(device, dtype)[gi], center_noise,
+                                         extent_noise, generator=generator)
+                b_idx.append(torch.full_like(slot, b))
+                q_idx.append(slot)
+                g_idx.append(gi)
+            else:  # background queries at random cells
+                c = torch.rand((d, 2), generator=generator, dtype=dtype).to(device)
+                c = c.clamp(1e-4, 1 - 1e-4)
+                e = torch.full((d, 4), 0.02, dtype=dtype, device=device)
+            refs.append(c)
+            lrtbs.append(e)
+            # the cell under the noised centre (centres are normalised by the
+            # unpadded img_shape, cells lie on the padded input)
+            img_h, img_w = metas[b]['img_shape'][:2]
+            ix = (c[:, 0] * float(img_w) / sx).floor().long().clamp(0, w - 1)
+            iy = (c[:, 1] * float(img_h) / sy).floor().long().clamp(0, h - 1)
+            cells.append(iy * w + ix)
+        ref = torch.stack(refs)
+        lrtb = torch.stack(lrtbs)
+        idx = torch.stack(cells)  # (B, D)
+
+        def take(t):
+            return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1]))
+
+        query = self.query_proj(take(feat))
+        pos = coordinate_to_encoding(ref, num_feats=self.embed_dims // 2)
+        proposals = {k: take(v.detach()) if v.dim() == 3 else v.detach().gather(1, idx)
+                     for k, v in dense.get('raw', {}).items()}
+        proposals['lrtb_logit'] = inverse_sigmoid(lrtb)
+        e = torch.zeros(0, dtype=torch.long, device=device)
+        return dict(query=query, query_pos=self.query_pos_head(pos),
+                    reference_points=ref, reference_lrtb=lrtb, proposals=proposals,
+                    group_size=size,
+                    b_idx=torch.cat(b_idx) if b_idx else e,
+                    q_idx=torch.cat(q_idx) if q_idx else e,
+                    g_idx=torch.cat(g_idx) if g_idx else e)
+
     # ------------------------------------------------------------------ targets
     def targets(self, gts: List[Dict[str, Tensor]], dense: Dict[str, Tensor],
                 metas: List[dict]) -> Tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -100,6 +100,10 @@ class MonoGAE(Base3DDetector):
             stride-4 stage, with ``out_indices`` starting at 0) that bypasses the neck
             and goes to the proposal head (its ``fine_channels``: dense predictions
             on a finer grid).  The neck gets the other outputs.
+        denoising (dict, optional): query denoising in training (DN-DETR / DINO;
+            :mod:`monogae.models.denoising`): ``num_groups``, ``center_noise``,
+            ``extent_noise``, ``loss_weight``; needs a ``proposal_head`` and
+            ``bbox_head.refine_proposals``.  None: off.  Test time is unchanged.
         cnn_autocast (str, optional): ``'bf16'`` runs backbone and neck under bf16
             autocast on CPU (training and inference; their outputs are cast back to
             float32, the transformer, heads and losses stay in float32); None: fp32.
@@ -129,6 +133,7 @@ class MonoGAE(Base3DDetector):
                  proposal_head: Optional[dict] = None,
                  fine_feature_index: Optional[int] = None,
                  ground_prior: Optional[str] = None,
+                 denoising: Optional[dict] = None,
                  cnn_autocast: Optional[str] = None,
                  train_cfg: Optional[dict] = None,
                  test_cfg: Optional[dict] = None,
@@ -207,6 +212,14 @@ class MonoGAE(Base3DDetector):
                 self.proposal_head is None:
             raise ValueError('MonoGAE: bbox_head.refine_proposals=True needs a '
                              'proposal_head (the dense predictions it refines)')
+        from .denoising import check_denoising_cfg
+        self.denoising = check_denoising_cfg(denoising)
+        if self.denoising is not None and not (
+                self.proposal_head is not None and
+                getattr(self.bbox_head, 'refine_proposals', False)):
+            raise ValueError('MonoGAE: denoising needs a proposal_head and '
+                             'bbox_head.refine_proposals=True (its queries are made '
+                             'like the selected proposals)')
         self._last_ground_shape: Optional[Tuple[int, int]] = None
         self._channels_last = False
         self._inference_only = False
@@ -416,11 +429,14 @@ class MonoGAE(Base3DDetector):
                     level_start_index: Optional[Tensor] = None,
                     batch_data_samples: Optional[List] = None,
                     ground_map: Optional[Tensor] = None,
-                    fine_feat: Optional[Tensor] = None) -> Tuple[Dict, Dict]:
+                    fine_feat: Optional[Tensor] = None,
+                    gts: Optional[List[Dict[str, Tensor]]] = None) -> Tuple[Dict, Dict]:
         """Queries ``query_pos, query`` (B, Q, C) and reference centres (B, Q, 2):
         learnable (the paper), or with a ``proposal_head`` selected from the dense
         predictions on the encoder tokens (returned as ``dense_outs`` for its loss
-        and for ``test_cfg.output='dense'``)."""
+        and for ``test_cfg.output='dense'``).  In training with ``denoising`` and the
+        batch's encoded targets ``gts``, the denoising queries follow the selected
+        ones (with the decoder's ``self_attn_mask``; ``dn`` for the head's loss)."""
         if self.proposal_head is not None:
             metas = [ds.metainfo for ds in batch_data_samples]
             dense = self.proposal_head(memory, spatial_shapes, level_start_index, metas,
@@ -430,9 +446,12 @@ class MonoGAE(Base3DDetector):
             head_in = dict(dense_outs=dense)
             if getattr(self.bbox_head, 'refine_proposals', False):
                 head_in['proposals'] = sel['proposals']
-            return dict(query=sel['query'], query_pos=sel['query_pos'], memory=memory,
-                        reference_points=sel['reference_points'],
-                        reference_lrtb=sel['reference_lrtb']), head_in
+            dec = dict(query=sel['query'], query_pos=sel['query_pos'], memory=memory,
+                       reference_points=sel['reference_points'],
+                       reference_lrtb=sel['reference_lrtb'])
+            if self.training and self.denoising is not None and gts is not None:
+                self._add_denoising_queries(dec, head_in, dense, gts, metas)
+            return dec, head_in
         bsz = memory.shape[0]
         query_pos, query = torch.split(self.query_embedding.weight, self.embed_dims, dim=1)
         query_pos = query_pos.unsqueeze(0).expand(bsz, -1, -1)
@@ -441,13 +460,35 @@ class MonoGAE(Base3DDetector):
         return dict(query=query, query_pos=query_pos, memory=memory,
                     reference_points=reference_points), dict()
 
+    def _add_denoising_queries(self, dec: Dict, head_in: Dict, dense: Dict,
+                               gts: List[Dict[str, Tensor]], metas: List[dict]) -> None:
+        """Append the denoising queries to the selected ones (in place)."""
+        from .denoising import denoising_attn_mask
+        cfg = self.denoising
+        dn = self.proposal_head.denoising_queries(
+            dense, gts, metas, num_groups=cfg['num_groups'],
+            center_noise=cfg['center_noise'], extent_noise=cfg['extent_noise'])
+        if dn is None:  # no object in the batch
+            return
+        num_matching = dec['query'].shape[1]
+        for key in ('query', 'query_pos', 'reference_points', 'reference_lrtb'):
+            dec[key] = torch.cat([dec[key], dn[key]], 1)
+        head_in['proposals'] = {k: torch.cat([v, dn['proposals'][k]], 1)
+                                for k, v in head_in['proposals'].items()}
+        dec['self_attn_mask'] = denoising_attn_mask(
+            num_matching, cfg['num_groups'], dn['group_size'], device=dec['query'].device)
+        head_in['dn'] = dict(num_matching=num_matching, b_idx=dn['b_idx'],
+                             q_idx=dn['q_idx'], g_idx=dn['g_idx'],
+                             loss_weight=cfg['loss_weight'])
+
     def forward_decoder(self, query: Tensor, query_pos: Tensor, memory: Tensor,
                         memory_mask: Optional[Tensor], reference_points: Tensor,
                         spatial_shapes: Tensor, level_start_index: Tensor,
                         valid_ratios: Tensor, ground_embed: Optional[Tensor] = None,
                         ground_pos: Optional[Tensor] = None,
                         ground_mask: Optional[Tensor] = None,
-                        reference_lrtb: Optional[Tensor] = None) -> Dict[str, Tensor]:
+                        reference_lrtb: Optional[Tensor] = None,
+                        self_attn_mask: Optional[Tensor] = None) -> Dict[str, Tensor]:
         hidden_states, references = self.decoder(
             query=query, query_pos=query_pos, value=memory, key_padding_mask=memory_mask,
             reference_points=reference_points, reference_lrtb=reference_lrtb,
@@ -455,16 +496,19 @@ class MonoGAE(Base3DDetector):
             level_start_index=level_start_index, valid_ratios=valid_ratios,
             ground_embed=ground_embed, ground_pos=ground_pos, ground_mask=ground_mask,
             reg_branches=self.bbox_head.reg_branches if self.with_box_refine else None,
-            lrtb_residual=bool(getattr(self.bbox_head, 'refine_proposals', False)))
+            lrtb_residual=bool(getattr(self.bbox_head, 'refine_proposals', False)),
+            self_attn_mask=self_attn_mask)
         return dict(hidden_states=hidden_states, references=references)
 
     def forward_transformer(self, mlvl_feats: Tuple[Tensor, ...],
                             batch_data_samples: Optional[List] = None,
                             input_shape: Optional[Tuple[int, int]] = None,
-                            fine_feat: Optional[Tensor] = None
+                            fine_feat: Optional[Tensor] = None,
+                            gts: Optional[List[Dict[str, Tensor]]] = None
                             ) -> Tuple[Dict, Dict]:
         """pre_transformer -> forward_ground -> forward_encoder -> pre_decoder ->
-        forward_decoder.  Returns ``(head_inputs, ground_outputs)``."""
+        forward_decoder.  Returns ``(head_inputs, ground_outputs)``; ``gts`` (the
+        encoded targets, training) feed the denoising queries."""
         enc_in, dec_in, ground_in = self.pre_transformer(mlvl_feats, batch_data_samples,
                                                          input_shape)
         ground_out = self.forward_ground(
@@ -475,7 +519,8 @@ class MonoGAE(Base3DDetector):
             enc_out.update(spatial_shapes=enc_in['spatial_shapes'],
                            level_start_index=enc_in['level_start_index'],
                            batch_data_samples=batch_data_samples,
-                           ground_map=ground_out.get('ground_map'), fine_feat=fine_feat)
+                           ground_map=ground_out.get('ground_map'), fine_feat=fine_feat,
+                           gts=gts)
         tmp_dec_in, head_in = self.pre_decoder(**enc_out)
         dec_in.update(tmp_dec_in)
         dec_in.update(ground_embed=ground_out['ground_embed'],
@@ -486,11 +531,11 @@ class MonoGAE(Base3DDetector):
             head_in['ground_map'] = ground_out.get('ground_map')
         return head_in, ground_out
 
-    def _run(self, batch_inputs, batch_data_samples):
+    def _run(self, batch_inputs, batch_data_samples, gts=None):
         imgs = batch_inputs['imgs'] if isinstance(batch_inputs, dict) else batch_inputs
         feats, fine = self.extract_feats(batch_inputs)
         return self.forward_transformer(feats, batch_data_samples, tuple(imgs.shape[-2:]),
-                                        fine_feat=fine)
+                                        fine_feat=fine, gts=gts)
 
     # ------------------------------------------------------------ entry points
     def loss(self, batch_inputs: Union[dict, Tensor],
@@ -500,10 +545,11 @@ class MonoGAE(Base3DDetector):
                                'optimize_for_inference(fuse_conv_bn=True) (BatchNorm '
                                'folded into the convolutions) and cannot be trained; '
                                'build a fresh model for training')
-        head_in, ground_out = self._run(batch_inputs, batch_data_samples)
-        dense = head_in.pop('dense_outs', None)
-        # the batch's targets, encoded once for the decoder head and the proposal head
+        # the batch's targets, encoded once for the decoder head, the proposal head
+        # and the denoising queries
         gts = self.bbox_head._collect_gt(batch_data_samples)
+        head_in, ground_out = self._run(batch_inputs, batch_data_samples, gts=gts)
+        dense = head_in.pop('dense_outs', None)
         losses = self.bbox_head.loss(**head_in, batch_data_samples=batch_data_samples,
                                      gts=gts)
         if dense is not None:

@@ -685,25 +685,43 @@ class MonoGAEHead(BaseModule):
     def loss(self, hidden_states: Tensor, references: Tensor,
              batch_data_samples: List, ground_map: Optional[Tensor] = None,
              gts: Optional[List[Dict[str, Tensor]]] = None,
-             proposals: Optional[Dict[str, Tensor]] = None) -> Dict[str, Tensor]:
+             proposals: Optional[Dict[str, Tensor]] = None,
+             dn: Optional[Dict] = None) -> Dict[str, Tensor]:
         """Losses of the last layer (``loss_*``) and auxiliary layers (``d{i}.loss_*``).
         ``gts``: the batch's targets from :meth:`_collect_gt` when the caller has them
-        already (the detector encodes them once for this head and its proposal head)."""
+        already (the detector encodes them once for this head and its proposal head).
+        ``dn``: the detector's query denoising (see :meth:`loss_by_feat`)."""
         outs = self(hidden_states, references, ground_map=ground_map,
                     batch_img_metas=[ds.metainfo for ds in batch_data_samples],
                     proposals=proposals)
-        return self.loss_by_feat(outs, batch_data_samples, gts=gts)
+        return self.loss_by_feat(outs, batch_data_samples, gts=gts, dn=dn)
 
     def loss_by_feat(self, outs: Dict[str, Tensor], batch_data_samples: List,
-                     gts: Optional[List[Dict[str, Tensor]]] = None) -> Dict[str, Tensor]:
+                     gts: Optional[List[Dict[str, Tensor]]] = None,
+                     dn: Optional[Dict] = None) -> Dict[str, Tensor]:
+        """Hungarian-matched losses per layer.  With ``dn`` (query denoising:
+        ``num_matching``, the fixed assignment ``b_idx``, ``q_idx``, ``g_idx`` of the
+        queries after the first ``num_matching``, ``loss_weight``) the matching runs on
+        the first ``num_matching`` queries only and the denoising queries get the same
+        losses on their own objects (``dn.loss_*``, ``d{i}.dn.loss_*``) times
+        ``loss_weight``."""
         if gts is None:
             gts = self._collect_gt(batch_data_samples)
         metas = [ds.metainfo for ds in batch_data_samples]
         num_layers = outs['cls'].shape[0]
+        nm = dn['num_matching'] if dn is not None else None
         losses = dict()
         for i in range(num_layers):
-            layer_losses = self.loss_by_layer({k: v[i] for k, v in outs.items()}, gts, metas)
+            layer = {k: v[i] for k, v in outs.items()}
             prefix = '' if i == num_layers - 1 else f'd{i}.'
+            if dn is not None:
+                dn_layer = {k: v[:, nm:] for k, v in layer.items()}
+                layer = {k: v[:, :nm] for k, v in layer.items()}
+                dn_losses = self.loss_matched(dn_layer, dn['b_idx'], dn['q_idx'],
+                                              dn['g_idx'], gts, metas)
+                losses.update({f'{prefix}dn.{k}': v * dn['loss_weight']
+                               for k, v in dn_losses.items()})
+            layer_losses = self.loss_by_layer(layer, gts, metas)
             losses.update({prefix + k: v for k, v in layer_losses.items()})
         return losses
 

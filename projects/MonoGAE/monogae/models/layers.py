@@ -115,7 +115,9 @@ class EfficientMultiheadAttention(BaseModule):
     def forward(self, query: Tensor, key: Optional[Tensor] = None,
                 value: Optional[Tensor] = None, query_pos: Optional[Tensor] = None,
                 key_pos: Optional[Tensor] = None, key_padding_mask: Optional[Tensor] = None,
-                **kwargs) -> Tensor:
+                attn_mask: Optional[Tensor] = None, **kwargs) -> Tensor:
+        """``attn_mask`` (Q, K) or (B, Q, K) bool, True = the query may not attend to
+        that key (combined with ``key_padding_mask`` (B, K), True = padding)."""
         keep = (not self.training) if self.keep_attn_weights is None \
             else bool(self.keep_attn_weights)
         if key is None:
@@ -124,12 +126,13 @@ class EfficientMultiheadAttention(BaseModule):
             value = key
         q = query if query_pos is None else query + query_pos
         k = key if key_pos is None else key + key_pos
-        out, weights = self._attend(q, k, value, key_padding_mask, keep)
+        out, weights = self._attend(q, k, value, key_padding_mask, keep, attn_mask)
         self.last_attn_weights = weights.detach() if keep else None
         return query + self.proj_drop(out)
 
     def _attend(self, q: Tensor, k: Tensor, v: Tensor, key_padding_mask: Optional[Tensor],
-                need_weights: bool) -> Tuple[Tensor, Optional[Tensor]]:
+                need_weights: bool, attn_mask: Optional[Tensor] = None
+                ) -> Tuple[Tensor, Optional[Tensor]]:
         """Attention with ``self.attn``'s parameters, computed batch-first throughout.
 
         Same result as ``self.attn(q, k, v, ...)`` (checked in the tests), without its
@@ -151,6 +154,10 @@ class EfficientMultiheadAttention(BaseModule):
         vh = F.linear(v, w_v, b_v).view(b, nk, h, c // h).transpose(1, 2)
         pad = None if key_padding_mask is None else \
             key_padding_mask.to(torch.bool).view(b, 1, 1, nk)  # True = ignore
+        if attn_mask is not None:
+            am = attn_mask.to(torch.bool)
+            am = am.view(1, 1, nq, nk) if am.dim() == 2 else am.view(b, 1, nq, nk)
+            pad = am if pad is None else (pad | am)
         drop = attn.dropout if self.training else 0.0
         weights = None
         if need_weights:
@@ -240,10 +247,13 @@ class GroundGuidedDecoderLayer(BaseModule):
                 key_padding_mask: Optional[Tensor], reference_points: Tensor,
                 spatial_shapes: Tensor, level_start_index: Tensor,
                 ground_embed: Optional[Tensor] = None, ground_pos: Optional[Tensor] = None,
-                ground_mask: Optional[Tensor] = None) -> Tensor:
+                ground_mask: Optional[Tensor] = None,
+                self_attn_mask: Optional[Tensor] = None) -> Tensor:
         """query, query_pos (B, Q, C); value (B, N, C); reference_points
         (B, Q, L, 2|4) normalised (already multiplied by the valid ratios);
-        ground_embed, ground_pos (B, K, C); ground_mask (B, K) bool -> (B, Q, C)."""
+        ground_embed, ground_pos (B, K, C); ground_mask (B, K) bool;
+        ``self_attn_mask`` (Q, Q) or (B, Q, Q) bool, True = blocked (query
+        denoising's groups) -> (B, Q, C)."""
         norms = iter(self.norms)
         if self.with_ground_attn:
             if ground_embed is None:
@@ -253,7 +263,7 @@ class GroundGuidedDecoderLayer(BaseModule):
                                      key_pos=ground_pos, key_padding_mask=ground_mask)
             query = next(norms)(query)
         query = self.self_attn(query=query, key=query, value=query, query_pos=query_pos,
-                               key_pos=query_pos)
+                               key_pos=query_pos, attn_mask=self_attn_mask)
         query = next(norms)(query)
         query = self.cross_attn(query=query, value=value, query_pos=query_pos,
                                 key_padding_mask=key_padding_mask,
@@ -289,7 +299,9 @@ class GroundGuidedDecoder(BaseModule):
     cross-attention uses the box around it (:func:`references_to_boxes`); the
     refined references are detached between layers (Deformable DETR).  With
     ``lrtb_residual`` (the head's ``refine_proposals``) the extent logits are residuals
-    on ``inverse_sigmoid(reference_lrtb)``.
+    on ``inverse_sigmoid(reference_lrtb)``.  ``self_attn_mask`` (Q, Q) or (B, Q, Q)
+    bool (True = blocked) goes to every layer's self-attention (query denoising: the
+    matching queries must not see the noised ground truth).
 
     ``forward`` returns ``(hidden_states (num_layers, B, Q, C), references
     (num_layers + 1, B, Q, 2))``: ``references[i]`` is the centre reference that
@@ -315,7 +327,8 @@ class GroundGuidedDecoder(BaseModule):
                 ground_mask: Optional[Tensor] = None,
                 reg_branches: Optional[nn.ModuleList] = None,
                 reference_lrtb: Optional[Tensor] = None,
-                lrtb_residual: bool = False) -> Tuple[Tensor, Tensor]:
+                lrtb_residual: bool = False,
+                self_attn_mask: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         if reference_points.shape[-1] != 2:
             raise ValueError('GroundGuidedDecoder: initial reference_points must be '
                              f'(B, Q, 2), got {tuple(reference_points.shape)}')
@@ -334,7 +347,8 @@ class GroundGuidedDecoder(BaseModule):
                                                           -1)[:, None]
             query = layer(query, query_pos, value, key_padding_mask, ref_input,
                           spatial_shapes, level_start_index, ground_embed=ground_embed,
-                          ground_pos=ground_pos, ground_mask=ground_mask)
+                          ground_pos=ground_pos, ground_mask=ground_mask,
+                          self_attn_mask=self_attn_mask)
             if reg_branches is not None:
                 tmp = reg_branches[i](query)
                 ref_center = (tmp[..., :2] + inverse_sigmoid(ref_center)).sigmoid().detach()
