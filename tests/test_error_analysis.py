@@ -121,6 +121,9 @@ def test_statistics_per_distance_bin():
         y_gc = 5.0 - 0.75
         du = 1000.0 * y_gc * abs(1 / (z_gt + e) - 1 / z_gt)
         assert s['center_median_px'] == pytest.approx(du, rel=1e-6)
+        # ... all of it along v (x = 0 keeps u at the principal point)
+        assert s['center_v_median_px'] == pytest.approx(du, rel=1e-6)
+        assert s['center_u_median_px'] == pytest.approx(0, abs=1e-6)
     heading = {b: (car[b]['heading_median_deg'], car[b]['heading_mod180_median_deg'])
                for b in res['bin_labels']}
     d = math.degrees

@@ -503,8 +503,12 @@ def _cell_stats(t: dict, sel: np.ndarray, n_unmatched_pred: int,
     out.update(heading_median_deg=_median(e), heading_gt30_frac=_frac(e > heading_thr, n_m),
                heading_mod180_median_deg=_median(e180),
                heading_mod180_gt30_frac=_frac(e180 > heading_thr, n_m))
-    out['center_median_px'] = _median(np.linalg.norm(t['pred_uv'][m] - t['gt_uv'][m],
-                                                     axis=1)) if n_m else None
+    duv = t['pred_uv'][m] - t['gt_uv'][m]
+    out['center_median_px'] = _median(np.linalg.norm(duv, axis=1)) if n_m else None
+    # the two image axes apart: u moves a box sideways (z / f metres per pixel), v
+    # moves its ground-plane depth (about z^2 / (f h_cam) metres per pixel)
+    out['center_u_median_px'] = _median(np.abs(duv[:, 0])) if n_m else None
+    out['center_v_median_px'] = _median(np.abs(duv[:, 1])) if n_m else None
     out['candidates'] = {k: _depth_stats(v[m], t['gt_depth'][m])
                          for k, v in t['candidates'].items()}
     return out
@@ -519,7 +523,8 @@ def error_statistics(table: Mapping, classes: Sequence[str],
     ``size_abs_median_m`` ``{l, h, w}``, ``size_rel_median_pct`` (median over objects
     of the mean relative error of l, h, w), ``heading_median_deg``,
     ``heading_gt30_frac``, ``heading_mod180_median_deg``, ``heading_mod180_gt30_frac``,
-    ``center_median_px`` and ``candidates`` ``{name: {n, abs_median_m,
+    ``center_median_px`` (image distance), ``center_u_median_px`` /
+    ``center_v_median_px`` (absolute error along u / v) and ``candidates`` ``{name: {n, abs_median_m,
     rel_median_pct, bias_median_m}}``; medians are None without matched objects."""
     out = {}
     fp = table['unmatched_pred']
@@ -712,9 +717,11 @@ def format_error_tables(res: Mapping) -> str:
                          f'{_f(s["depth_rel_median_pct"], ".1f", 8)}'
                          f'{_f(s["depth_bias_median_m"], "+.2f", 8)}')
     lines += ['', 'Size, heading, projected centre (medians; heading % 180: the error '
-              'modulo 180 deg; >30: fraction above 30 deg)']
+              'modulo 180 deg; >30: fraction above 30 deg; ctr: the projected centre, '
+              'image distance and |du|, |dv| apart, original pixels)']
     head = (f'{"Class":<{cw}}{"Dist":>7}{"match":>6}{"|dl| m":>8}{"|dh| m":>8}{"|dw| m":>8}'
-            f'{"size %":>8}{"head deg":>9}{">30":>6}{"%180 deg":>9}{">30":>6}{"ctr px":>8}')
+            f'{"size %":>8}{"head deg":>9}{">30":>6}{"%180 deg":>9}{">30":>6}{"ctr px":>8}'
+            f'{"|du|":>6}{"|dv|":>6}')
     lines += [head, '-' * len(head)]
     for cls in classes:
         for lab in labels:
@@ -727,7 +734,9 @@ def format_error_tables(res: Mapping) -> str:
                          f'{_pct(s["heading_gt30_frac"], ".0f", 6)}'
                          f'{_f(s["heading_mod180_median_deg"], ".1f", 9)}'
                          f'{_pct(s["heading_mod180_gt30_frac"], ".0f", 6)}'
-                         f'{_f(s["center_median_px"], ".1f", 8)}')
+                         f'{_f(s["center_median_px"], ".1f", 8)}'
+                         f'{_f(s.get("center_u_median_px"), ".1f", 6)}'
+                         f'{_f(s.get("center_v_median_px"), ".1f", 6)}')
     cands = res.get('depth_candidates') or []
     if cands:
         lines += ['', 'Depth candidates (|dz| m / |dz| % / bias m of each candidate, '
