@@ -5,14 +5,13 @@ import os.path as osp
 
 import pytest
 import torch
-from mmdet3d.registry import MODELS
 from mmengine import Config
 
 import monogae.models  # noqa: F401
 from monogae.models.denoising import (check_denoising_cfg, denoising_attn_mask,
                                       noised_references)
 from monogae.models.layers import EfficientMultiheadAttention
-from monogae.models.testing import make_fake_batch
+from monogae.models.testing import build_seeded, make_fake_batch, train_losses
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
@@ -22,24 +21,16 @@ pytestmark = pytest.mark.usefixtures('one_thread')
 
 
 def _model(denoising=None, refine=True, seed=0):
+    """The small model with keypoints and proposal refinement (+ denoising)."""
     cfg = copy.deepcopy(Config.fromfile(SMALL).model)
-    cfg.num_queries = 20
-    cfg.bbox_head.depth_from_ground = 'pred'
-    cfg.bbox_head.refine_proposals = refine
-    cfg.bbox_head.with_keypoints = True
-    cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
-    cfg.ground_prior = 'denorm'
-    cfg.denoising = denoising
-    torch.manual_seed(seed)
-    model = MODELS.build(cfg)
-    model.init_weights()
-    return model
+    cfg.update(num_queries=20, ground_prior='denorm', denoising=denoising,
+               proposal_head=dict(type='DenseProposalHead', reg_radius=1))
+    cfg.bbox_head.update(depth_from_ground='pred', refine_proposals=refine,
+                         with_keypoints=True)
+    return build_seeded(cfg, seed)
 
 
-def _losses(model, batch):
-    model.train()
-    data = model.data_preprocessor(copy.deepcopy(batch), True)
-    return model.loss(data['inputs'], data['data_samples'])
+_losses = train_losses
 
 
 def test_noised_references_stay_within_the_noise_bounds():

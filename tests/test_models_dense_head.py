@@ -9,7 +9,8 @@ from mmdet3d.registry import MODELS
 from mmengine import Config
 
 import monogae.models  # noqa: F401
-from monogae.models.testing import ground_branch_outputs, make_fake_batch
+from monogae.models.testing import (build_seeded, ground_branch_outputs, make_fake_batch,
+                                     train_losses)
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
@@ -407,16 +408,10 @@ def _keypoint_model(depth_from_corners=False, **head):
     cfg.bbox_head.update(head)
     cfg.proposal_head = dict(type='DenseProposalHead', reg_radius=1)
     cfg.ground_prior = 'denorm'
-    torch.manual_seed(0)
-    model = MODELS.build(cfg)
-    model.init_weights()
-    return model
+    return build_seeded(cfg)
 
 
-def _train_losses(model, batch):
-    model.train()
-    data = model.data_preprocessor(copy.deepcopy(batch), True)
-    return model.loss(data['inputs'], data['data_samples'])
+_train_losses = train_losses
 
 
 def test_keypoints_are_predicted_refined_and_trained_by_both_heads():

@@ -145,3 +145,21 @@ def ground_branch_outputs(model, batch: Dict) -> Tuple[Dict, tuple, Optional[tor
         prior = model.ground_prior_planes(data['data_samples'], feats[0])
         gmap = model.forward_ground(feats, prior=prior)['ground_map']
     return data, feats, prior, gmap
+
+
+def build_seeded(model_cfg, seed: int = 0):
+    """``MODELS.build(model_cfg)`` with ``init_weights()`` after ``torch.manual_seed``
+    (two builds of one config and seed hold the same weights)."""
+    from mmdet3d.registry import MODELS
+    torch.manual_seed(seed)
+    model = MODELS.build(model_cfg)
+    model.init_weights()
+    return model
+
+
+def train_losses(model, batch: Dict) -> Dict[str, torch.Tensor]:
+    """Training-mode losses of ``model`` on a copy of ``batch``."""
+    import copy
+    model.train()
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    return model.loss(data['inputs'], data['data_samples'])
