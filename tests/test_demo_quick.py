@@ -235,3 +235,35 @@ def test_tta_stage_is_skipped_without_tta_or_flip():
     assert demo.with_tta_stage(demo.parse_args([]))
     assert not demo.with_tta_stage(demo.parse_args(['--no-tta']))
     assert not demo.with_tta_stage(demo.parse_args(['--no-flip']))
+
+
+def test_sigterm_stops_the_running_stage(tmp_path):
+    """``kill`` of the main job ends its running stage too (no orphaned training)."""
+    import signal
+    import time
+    pid_file = tmp_path / 'child.pid'
+    script = (
+        'import importlib.util, sys\n'
+        f'spec = importlib.util.spec_from_file_location("d", {osp.join(ROOT, "tools", "demo.py")!r})\n'
+        'd = importlib.util.module_from_spec(spec); spec.loader.exec_module(d)\n'
+        'd.stop_stages_on_sigterm()\n'
+        'child = ("import os, time; open(%r, \'w\').write(str(os.getpid())); '
+        f'time.sleep(120)" % {str(pid_file)!r})\n'
+        'd.Stages(1).run("sleep", [sys.executable, "-c", child])\n')
+    proc = subprocess.Popen([sys.executable, '-c', script], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.time() - t0 < 60 and proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    child = int(pid_file.read_text())
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode != 0 and 'stopped by signal' in err
+    time.sleep(0.5)
+    try:  # the child is gone (or a zombie about to be reaped)
+        os.kill(child, 0)
+        with open(f'/proc/{child}/status') as f:
+            assert 'zombie' in f.read().lower()
+    except (ProcessLookupError, FileNotFoundError):
+        pass

@@ -413,5 +413,17 @@ def main(argv=None):
     return summary
 
 
+def stop_stages_on_sigterm():
+    """Make SIGTERM (``kill``, a job scheduler) end the running stage too: the signal
+    becomes a ``SystemExit``, on which ``subprocess.run`` kills its child (without
+    this the training stage would run on, orphaned)."""
+    import signal
+
+    def handler(signum, frame):
+        raise SystemExit(f'[demo] stopped by signal {signum}')
+    signal.signal(signal.SIGTERM, handler)
+
+
 if __name__ == '__main__':
+    stop_stages_on_sigterm()
     main()
