@@ -29,9 +29,17 @@ model = dict(
                    loss_angle=dict(type='MultiBinAngleLoss', num_bins=12, loss_weight=4.0),
                    loss_dim=dict(type='mmdet.L1Loss', loss_weight=4.0)),
     # dense supervision of the encoder's stride-8 tokens + top-k query selection
-    # (docs/learning.md: the decisive change for short schedules)
+    # (docs/learning.md: the decisive change for short schedules), its predictions
+    # made on the stride-4 grid: the stride-8 tokens upsampled and added to a
+    # projection of the backbone's stride-4 stage, which bypasses the neck
+    # (docs/learning.md, rows F4_320: Car AP3D 10.90 / 8.30 -> 17.60 / 16.45 for two
+    # training seeds, AP2D 63.4 / 59.6 -> 70.1 / 71.6, recall 76 -> 84 %, after the same
+    # 2400 steps at 320x192, at the same step time)
+    backbone=dict(out_indices=(0, 1, 2, 3)),
+    fine_feature_index=0,
     proposal_head=dict(type='DenseProposalHead', level=0, reg_radius=1,
-                       depth_bias_init=40.0),
+                       depth_bias_init=40.0,
+                       fine_channels=32),  # half-width ResNet-18: 32 channels at 1/4
     # the plane map is a residual on the frame's calibrated plane (denorm)
     ground_prior='denorm',
     # test time: scores x depth confidence exp(-sigma) (3D boxes ranked by how sure

@@ -194,13 +194,19 @@ def test_ground_prior_starts_at_the_calibrated_plane_and_follows_it():
         model.ground_prior_planes(ds, feats[0])
 
 
-def test_paper_config_two_stage_option_builds_and_trains_one_step():
+@pytest.mark.parametrize('fine', [False, True])
+def test_paper_config_two_stage_option_builds_and_trains_one_step(fine):
     cfg = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r50_two_stage.py'))
+    if fine:  # the README's stride-4 option of the paper config
+        cfg.merge_from_dict({'model.backbone.out_indices': (0, 1, 2, 3),
+                             'model.fine_feature_index': 0,
+                             'model.proposal_head.fine_channels': 256})
     model_cfg = copy.deepcopy(cfg.model)
     model_cfg.backbone.init_cfg = None  # nothing is downloaded in tests
     model = MODELS.build(model_cfg)
     model.init_weights()
     assert model.proposal_head is not None and model.ground_prior == 'denorm'
+    assert (model.proposal_head.fine_channels == 256) == fine
     assert model.num_queries == 100 and model.decoder.num_layers == 3
     model.train()
     batch = make_fake_batch(1, HW, num_objects=(2, ), seed=0)
@@ -340,8 +346,8 @@ def test_refine_proposals_without_a_proposal_head_is_an_error():
 
 
 def test_fine_grid_dense_head_predicts_at_stride_4_and_trains():
-    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
-                                   'r18_synthetic_fine4.py')).model
+    """The small config's dense head predicts on the stride-4 grid (its default)."""
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py')).model
     cfg = copy.deepcopy(cfg)
     cfg.num_queries = 20
     torch.manual_seed(0)
