@@ -370,6 +370,18 @@ def test_fine_grid_dense_head_predicts_at_stride_4_and_trains():
         bad = copy.deepcopy(cfg)
         bad.proposal_head.fine_channels = None
         MODELS.build(bad)
+    # the stride-8 variant (the earlier default) predicts on the encoder's tokens
+    coarse = copy.deepcopy(Config.fromfile(osp.join(
+        ROOT, 'configs', 'experiments', 'r18_synthetic_stride8.py')).model)
+    coarse.num_queries = 20
+    model = MODELS.build(coarse)
+    model.init_weights()
+    model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    with torch.no_grad():
+        head_in, _ = model._run(data['inputs'], data['data_samples'])
+    assert head_in['dense_outs']['grid'] == (HW[0] // 8, HW[1] // 8)
+    assert model.fine_feature_index is None and model.proposal_head.fine_channels is None
 
 
 def test_keypoint_targets_are_the_projected_corners_around_the_centre():
