@@ -39,6 +39,7 @@ from mmengine.model import BaseModule, bias_init_with_prob
 from torch import Tensor, nn
 
 from .coder import as_cam2img_tensor, depth_to_logit
+from .denoising import noised_references
 
 __all__ = ['DenseProposalHead']
 
@@ -289,7 +290,6 @@ class DenseProposalHead(BaseModule):
             group_size) and the fixed assignment ``b_idx``, ``q_idx`` (index into the
             D denoising queries), ``g_idx`` (each (P,)).
         """
-        from .denoising import noised_references
         counts = [len(g['labels']) for g in gts]
         size = max(counts) if counts else 0
         if size == 0:

@@ -35,6 +35,8 @@ from mmdet3d.structures import CameraInstance3DBoxes
 from torch import Tensor, nn
 from torch.nn.init import normal_
 
+from .denoising import check_denoising_cfg, denoising_attn_mask
+
 __all__ = ['MonoGAE']
 
 
@@ -212,7 +214,6 @@ class MonoGAE(Base3DDetector):
                 self.proposal_head is None:
             raise ValueError('MonoGAE: bbox_head.refine_proposals=True needs a '
                              'proposal_head (the dense predictions it refines)')
-        from .denoising import check_denoising_cfg
         self.denoising = check_denoising_cfg(denoising)
         if self.denoising is not None and not (
                 self.proposal_head is not None and
@@ -463,7 +464,6 @@ class MonoGAE(Base3DDetector):
     def _add_denoising_queries(self, dec: Dict, head_in: Dict, dense: Dict,
                                gts: List[Dict[str, Tensor]], metas: List[dict]) -> None:
         """Append the denoising queries to the selected ones (in place)."""
-        from .denoising import denoising_attn_mask
         cfg = self.denoising
         dn = self.proposal_head.denoising_queries(
             dense, gts, metas, num_groups=cfg['num_groups'],
