@@ -189,3 +189,25 @@ def test_benchmark_procs_reports_single_and_ddp_steps(tmp_path):
     assert res['speedup'] == pytest.approx(res['single_step_ms'] / res['ddp_step_ms'],
                                            rel=0.01)
     assert 'speed-up of ddp' in proc.stdout
+
+
+def test_benchmark_variants_times_each_variant(tmp_path):
+    """tools/benchmark_variants.py: two variants of the small config, interleaved."""
+    import importlib.util
+    import json
+    spec = importlib.util.spec_from_file_location(
+        'benchmark_variants', str(ROOT / 'tools' / 'benchmark_variants.py'))
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = tmp_path / 'v.json'
+    res = tool.main([str(ROOT / 'configs' / 'monogae_r18_synthetic.py'),
+                     '--variant', 'default', '--variant', 'q10', 'model.num_queries=10',
+                     '--shape', '64', '128', '--objects', '2', '--warmup', '0',
+                     '--repeats', '2', '--json', str(out)])
+    saved = json.loads(out.read_text())
+    assert [v['name'] for v in saved['variants']] == ['default', 'q10']
+    assert saved['variants'][1]['options'] == ['model.num_queries=10']
+    assert saved['variants'][0]['ratio'] == 1.0
+    assert all(len(v['train_step_ms_all']) == 2 and v['train_step_ms'] > 0
+               for v in saved['variants'])
+    assert saved['matmul_peak_gflops'] > 0 and res['threads'] >= 1
