@@ -43,6 +43,13 @@ from .denoising import noised_references
 
 __all__ = ['DenseProposalHead']
 
+
+def _take(t: Tensor, idx: Tensor) -> Tensor:
+    """Rows ``idx`` (B, Q) of per-cell values ``t`` (B, N) or (B, N, C)."""
+    if t.dim() == 2:
+        return t.gather(1, idx)
+    return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1]))
+
 # entries of the dense outputs that are not per-cell predictions
 _NOT_PREDICTIONS = ('feat', 'grid', 'stride', 'raw', 'scene_log_depth')
 
@@ -257,19 +264,22 @@ class DenseProposalHead(BaseModule):
         k = min(num_queries, scores.shape[1])
         idx = scores.topk(k, dim=1).indices  # (B, Q)
 
-        def take(t):
-            return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1]))
+        ref = _take(dense['center'].detach(), idx).clamp(1e-4, 1 - 1e-4)
+        lrtb = _take(dense['lrtb'].detach(), idx).clamp(1e-4, 1 - 1e-4)
+        return dict(self._queries_at(dense, idx, ref, lrtb), query_index=idx)
 
-        ref = take(dense['center'].detach()).clamp(1e-4, 1 - 1e-4)
-        lrtb = take(dense['lrtb'].detach()).clamp(1e-4, 1 - 1e-4)
-        query = self.query_proj(take(dense['feat']))
+    def _queries_at(self, dense: Dict[str, Tensor], idx: Tensor, ref: Tensor,
+                    lrtb: Tensor) -> Dict[str, Tensor]:
+        """Decoder queries at the cells ``idx`` (B, Q) with reference centres ``ref``
+        (B, Q, 2) and extents ``lrtb`` (B, Q, 4): content from the cells' tokens,
+        position from the sine encoding of ``ref``, ``proposals`` the cells' raw dense
+        outputs (detached) with ``lrtb_logit`` = ``inverse_sigmoid(lrtb)``."""
+        query = self.query_proj(_take(dense['feat'], idx))
         pos = coordinate_to_encoding(ref, num_feats=self.embed_dims // 2)
-        proposals = {k: take(v.detach()) if v.dim() == 3 else v.detach().gather(1, idx)
-                     for k, v in dense.get('raw', {}).items()}
+        proposals = {k: _take(v.detach(), idx) for k, v in dense.get('raw', {}).items()}
         proposals['lrtb_logit'] = inverse_sigmoid(lrtb)
         return dict(query=query, query_pos=self.query_pos_head(pos),
-                    reference_points=ref, reference_lrtb=lrtb, query_index=idx,
-                    proposals=proposals)
+                    reference_points=ref, reference_lrtb=lrtb, proposals=proposals)
 
     def denoising_queries(self, dense: Dict[str, Tensor], gts: List[Dict[str, Tensor]],
                           metas: List[dict], num_groups: int = 1, center_noise: float = 0.4,
@@ -326,19 +336,8 @@ class DenseProposalHead(BaseModule):
         ref = torch.stack(refs)
         lrtb = torch.stack(lrtbs)
         idx = torch.stack(cells)  # (B, D)
-
-        def take(t):
-            return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1]))
-
-        query = self.query_proj(take(feat))
-        pos = coordinate_to_encoding(ref, num_feats=self.embed_dims // 2)
-        proposals = {k: take(v.detach()) if v.dim() == 3 else v.detach().gather(1, idx)
-                     for k, v in dense.get('raw', {}).items()}
-        proposals['lrtb_logit'] = inverse_sigmoid(lrtb)
         e = torch.zeros(0, dtype=torch.long, device=device)
-        return dict(query=query, query_pos=self.query_pos_head(pos),
-                    reference_points=ref, reference_lrtb=lrtb, proposals=proposals,
-                    group_size=size,
+        return dict(self._queries_at(dense, idx, ref, lrtb), group_size=size,
                     b_idx=torch.cat(b_idx) if b_idx else e,
                     q_idx=torch.cat(q_idx) if q_idx else e,
                     g_idx=torch.cat(g_idx) if g_idx else e)
