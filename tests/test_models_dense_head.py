@@ -384,6 +384,41 @@ def test_fine_grid_dense_head_predicts_at_stride_4_and_trains():
     assert model.fine_feature_index is None and model.proposal_head.fine_channels is None
 
 
+def test_head_channels_puts_a_3x3_conv_before_the_outputs_and_trains():
+    """head_channels: a 3x3 conv (+ ReLU) between the map and the 1x1 outputs; the
+    predictions then see their cell's neighbours, the query content stays the map."""
+    cfg = copy.deepcopy(Config.fromfile(osp.join(ROOT, 'configs',
+                                                 'monogae_r18_synthetic.py')).model)
+    cfg.num_queries = 20
+    cfg.proposal_head.head_channels = 16
+    torch.manual_seed(0)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    head = model.proposal_head
+    conv = head.head_conv[0]
+    assert conv.kernel_size == (3, 3) and conv.out_channels == 16
+    assert head.out_conv.in_channels == 16
+    model.train()
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    head_in, _ = model._run(data['inputs'], data['data_samples'])
+    dense = head_in['dense_outs']
+    assert dense['grid'] == (HW[0] // 4, HW[1] // 4)
+    assert dense['feat'].shape[-1] == head.embed_dims  # the queries' content
+    losses = model.loss(data['inputs'], data['data_samples'])
+    total = sum(v for k, v in losses.items() if 'loss' in k)
+    total.backward()
+    assert torch.isfinite(total)
+    assert conv.weight.grad is not None and conv.weight.grad.abs().sum() > 0
+    # a perturbation of one cell of the map moves the outputs of its neighbours too
+    fmap = torch.zeros(1, head.embed_dims, 5, 5)
+    out0 = head.out_conv(head.head_conv(fmap))
+    fmap[0, :, 2, 2] = 1.0
+    out1 = head.out_conv(head.head_conv(fmap))
+    assert (out1 - out0)[0, :, 2, 3].abs().sum() > 0
+    assert (out1 - out0)[0, :, 0, 0].abs().sum() == 0
+
+
 def test_keypoint_targets_are_the_projected_corners_around_the_centre():
     """keypoint_targets: the 8 corners of mmdet3d's camera box projected with cam2img,
     minus the projected gravity centre, normalised by (W, H); corners behind the

@@ -98,6 +98,11 @@ class DenseProposalHead(BaseModule):
             projection of it (+ ReLU), and the dense predictions (and the selected queries' content) are made
             on that finer grid (CenterNet / MonoDLE predict at stride 4).  None: the
             level's own grid.
+        head_channels (int, optional): a 3x3 conv with this many channels (+ ReLU)
+            between the (fused) map and the 1x1 outputs, as CenterNet's and MonoDLE's
+            heads (``head_conv``): spatial context on the prediction grid itself,
+            where the fine path otherwise has only 1x1 layers.  The queries' content
+            stays the map's tokens.  None: the 1x1 outputs on the map directly.
     """
 
     def __init__(self,
@@ -118,6 +123,7 @@ class DenseProposalHead(BaseModule):
                  num_keypoints: int = 0,
                  num_depth_outputs: int = 3,
                  scene_depth_weight: float = 0.0,
+                 head_channels: Optional[int] = None,
                  init_cfg=None) -> None:
         super().__init__(init_cfg=init_cfg)
         self.num_classes = num_classes
@@ -151,7 +157,12 @@ class DenseProposalHead(BaseModule):
             raise ValueError(f'num_depth_outputs must be 3 or 4, got {num_depth_outputs}')
         self.splits = (num_classes, 2, 4, self.num_depth_outputs, 3, 2 * num_angle_bins, self.num_keypoints,
                        1 if self.scene_depth_weight > 0 else 0)
-        self.out_conv = nn.Conv2d(c, sum(self.splits), 1)
+        self.head_channels = head_channels
+        if head_channels is not None:
+            self.head_conv = nn.Sequential(nn.Conv2d(c, int(head_channels), 3, padding=1),
+                                           nn.ReLU(inplace=True))
+        self.out_conv = nn.Conv2d(c if head_channels is None else int(head_channels),
+                                  sum(self.splits), 1)
         self.loss_heatmap = MODELS.build(loss_heatmap)
         # query selection: content from the selected tokens, position from the centre
         self.query_proj = nn.Sequential(nn.Linear(c, c), nn.LayerNorm(c))
@@ -207,6 +218,8 @@ class DenseProposalHead(BaseModule):
         else:
             pred_in = self.tower(fmap)
         bsz, _, h, w = fmap.shape
+        if self.head_channels is not None:
+            pred_in = self.head_conv(pred_in)
         out = self.out_conv(pred_in).flatten(2).transpose(1, 2)  # (B, N, O)
         cls, off, lrtb, depth, dims, angle, kpt, scene = torch.split(out, self.splits,
                                                                      dim=-1)
