@@ -160,6 +160,12 @@ def test_depth_score_and_nms_at_test_time():
     got = dict(zip(ranked.query_index.tolist(), ranked.scores_3d.tolist()))
     assert got[0] == pytest.approx(float(s0), rel=1e-5)
     assert got[1] == pytest.approx(float(s1), rel=1e-5)
+    # a number scales sigma: exp(-2 sigma)
+    head.test_cfg = dict(max_per_img=nq, score_thr=0.0, depth_score=2.0)
+    got2 = dict(zip(*(t.tolist() for t in (lambda r: (r.query_index, r.scores_3d))(
+        head.predict_by_feat(outs, metas)[0][0]))))
+    s0_2 = torch.sigmoid(torch.tensor(3.0)) * torch.exp(torch.tensor(-2.0))
+    assert got2[0] == pytest.approx(float(s0_2), rel=1e-5)
     head.test_cfg = dict(max_per_img=nq, score_thr=0.0, nms_iou_thr=0.7)
     kept = head.predict_by_feat(outs, metas)[0][0]
     assert 0 in kept.query_index.tolist() and 1 not in kept.query_index.tolist()

@@ -177,9 +177,9 @@ class MonoGAEHead(BaseModule):
         loss_* (dict): loss configs (``loss_kpt``: the keypoints').
         train_cfg (dict): ``assigner``.
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
-            ``depth_score`` (bool, default False): multiply each score by the depth
-            confidence ``exp(-sigma)``, ``sigma = exp(depth_log_var)`` the Laplacian
-            scale in metres (GUPNet / MonoDLE rank 3D boxes this way; the class
+            ``depth_score`` (bool or float, default False): multiply each score by the
+            depth confidence ``exp(-s * sigma)``, ``sigma = exp(depth_log_var)`` the
+            Laplacian scale in metres, ``s`` = 1 for True, else the number (GUPNet / MonoDLE rank 3D boxes this way; the class
             probability stays in ``cls_scores``, see :func:`threshold_scores`);
             ``nms_iou_thr`` (float, optional): per-class NMS of the decoded 2D boxes
             (duplicates of one object among the queries).
@@ -763,9 +763,11 @@ class MonoGAEHead(BaseModule):
             q = torch.div(idx, k, rounding_mode='floor')
             labels = idx % k
             cls_scores = scores
-            if self.test_cfg.get('depth_score', False):
+            depth_score = self.test_cfg.get('depth_score', False)
+            if depth_score:
+                scale = 1.0 if depth_score is True else float(depth_score)
                 sigma = outs['depth_log_var'][b, q].clamp(max=10.0).exp()
-                scores = scores * torch.exp(-sigma)
+                scores = scores * torch.exp(-scale * sigma)
             center, lrtb = outs['center'][b, q], outs['lrtb'][b, q]
             depth = outs['depth'][b, q]
             dims = self.mean_size[labels] + outs['dim_res'][b, q]
