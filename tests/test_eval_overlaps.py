@@ -119,3 +119,31 @@ def test_bad_input():
     # zero-size boxes overlap nothing instead of producing NaN
     z = np.array([[0.0, 0.0, 0.0, 0.0, 0.0]])
     assert bev_box_overlap(z, z)[0, 0] == 0.0
+
+
+def test_nearly_coincident_boxes_overlap_fully():
+    """mmcv's polygon kernel gives about a third of the area for some nearly coincident
+    boxes (mmcv issue #2621); parallel pairs take the common-frame intersection."""
+    from mmcv.ops import box_iou_rotated
+    import torch
+    # a decoded prediction and its object, equal to float32 rounding
+    pred = np.array([[4.379497528076172, 6.000000476837158, 34.18325424194336,
+                      1.7999999523162842, 1.7000000476837158, 0.6000000238418579,
+                      0.08531379699707031]])
+    gt = np.array([[4.379497051239014, 6.0, 34.18325424194336, 1.7999999523162842,
+                    1.7000000476837158, 0.6000000238418579, 0.08531384915113449]])
+    t1 = torch.tensor(pred[:, [0, 2, 3, 5, 6]], dtype=torch.float32)
+    t2 = torch.tensor(gt[:, [0, 2, 3, 5, 6]], dtype=torch.float32)
+    t1[:, 4], t2[:, 4] = -t1[:, 4], -t2[:, 4]
+    raw = float(box_iou_rotated(t1, t2, aligned=True)[0])
+    assert raw < 0.5  # the kernel's failure this guards against
+    assert d3_box_overlap(pred, gt)[0, 0] == pytest.approx(1.0, abs=1e-5)
+    assert bev_box_overlap(pred[:, [0, 2, 3, 5, 6]], gt[:, [0, 2, 3, 5, 6]])[0, 0] == \
+        pytest.approx(1.0, abs=1e-5)
+    # parallel and shifted by 1 m along the length (ry 0.3): the rectangles' overlap
+    ry = 0.3
+    a = np.array([[0.0, 1.0, 20.0, 4.0, 1.5, 2.0, ry]])
+    b = a.copy()
+    b[0, 0] += np.cos(ry)
+    b[0, 2] -= np.sin(ry)
+    assert d3_box_overlap(a, b)[0, 0] == pytest.approx(3.0 / 5.0, abs=1e-5)

@@ -27,6 +27,7 @@ Semantics (all boxes in the camera frame, x right, y down, z forward):
 from __future__ import annotations
 
 import logging
+import math
 from typing import Sequence
 
 import numpy as np
@@ -36,7 +37,8 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     'rotated_bev_intersection', 'bev_box_overlap', 'd3_box_overlap',
-    'image_box_overlap', 'gpu_overlaps_available', 'batched_frame_overlaps'
+    'image_box_overlap', 'gpu_overlaps_available', 'batched_frame_overlaps',
+    'aligned_iou_3d'
 ]
 
 # Pairs per call of mmcv's kernel (bounds the temporary tensors to ~50 MB).
@@ -69,22 +71,50 @@ def _check_boxes(boxes: np.ndarray, ncol: int, name: str) -> np.ndarray:
     return boxes
 
 
-def _pair_intersections(b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
-    """Intersection areas of aligned pairs of BEV boxes, (P, 5) x (P, 5).
+# Pairs whose headings agree (modulo pi) to within this many radians get their BEV
+# intersection from the rectangles in a common frame instead of mmcv's polygon kernel,
+# which returns a third of the area or so for nearly coincident boxes (mmcv issue
+# #2621: a near-perfect prediction scored IoU 0.40); the error of the common-frame
+# intersection is of the order of this angle times the box size.
+_PARALLEL_TOL = 1e-3
 
-    Uses mmcv's ``box_iou_rotated(mode='iof', aligned=True)`` (float32, the
-    precision of mmdet3d's CUDA kernel) times the area of the first box.
-    """
+
+def _bev_pair_intersections(b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+    """Intersection areas (P,) of aligned pairs of BEV boxes ``(x, z, l, w, ry)``
+    (P, 5), float32 torch (mmcv's ``box_iou_rotated(mode='iof', aligned=True)`` times
+    the area of the first box, the precision of mmdet3d's CUDA kernel; nearly
+    parallel pairs in a common frame, see ``_PARALLEL_TOL``)."""
     from mmcv.ops import box_iou_rotated
+    t1, t2 = b1.clone(), b2.clone()
+    t1[:, 4] = -t1[:, 4]
+    t2[:, 4] = -t2[:, 4]
+    out = box_iou_rotated(t1, t2, mode='iof', aligned=True) * (b1[:, 2] * b1[:, 3])
+    dang = torch.remainder(b2[:, 4] - b1[:, 4] + math.pi / 2, math.pi) - math.pi / 2
+    par = dang.abs() < _PARALLEL_TOL
+    if bool(par.any()):
+        p1, p2 = b1[par], b2[par]
+        c, s = torch.cos(p1[:, 4]), torch.sin(p1[:, 4])
+        dx, dz = p2[:, 0] - p1[:, 0], p2[:, 1] - p1[:, 1]
+        # box 2's centre along box 1's length and width axes (the convention of the
+        # module docstring: the length axis is (cos ry, -sin ry) in (x, z))
+        along, across = dx * c - dz * s, dx * s + dz * c
+
+        def overlap(offset, a, b):
+            return (torch.minimum(a / 2, offset + b / 2) -
+                    torch.maximum(-a / 2, offset - b / 2)).clamp(min=0)
+        out[par] = overlap(along, p1[:, 2], p2[:, 2]) * overlap(across, p1[:, 3], p2[:, 3])
+    return out
+
+
+def _pair_intersections(b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
+    """Intersection areas of aligned pairs of BEV boxes, (P, 5) x (P, 5)
+    (:func:`_bev_pair_intersections` in float32, in chunks)."""
     out = np.empty(len(b1), dtype=np.float64)
     for s in range(0, len(b1), _PAIRS_PER_CALL):
         e = min(s + _PAIRS_PER_CALL, len(b1))
         t1 = torch.from_numpy(b1[s:e].astype(np.float32))
         t2 = torch.from_numpy(b2[s:e].astype(np.float32))
-        t1[:, 4] = -t1[:, 4]
-        t2[:, 4] = -t2[:, 4]
-        iof = box_iou_rotated(t1, t2, mode='iof', aligned=True).numpy()
-        out[s:e] = iof.astype(np.float64) * (b1[s:e, 2] * b1[s:e, 3])
+        out[s:e] = _bev_pair_intersections(t1, t2).numpy().astype(np.float64)
     return out
 
 
@@ -210,6 +240,33 @@ def d3_box_overlap(boxes: np.ndarray,
                            2,
                            device=device)
     return _d3_from_bev_inter(boxes, qboxes, rinc, criterion)
+
+
+def aligned_iou_3d(boxes1: torch.Tensor, boxes2: torch.Tensor) -> torch.Tensor:
+    """3D IoU of aligned pairs of camera-frame boxes, as torch tensors (no gradient):
+    the diagonal of :func:`d3_box_overlap` (same box layout and conventions), on the
+    tensors' device, for training targets.
+
+    Args:
+        boxes1, boxes2: (P, 7) ``[x, y, z, l, h, w, ry]``, bottom centre, camera
+            frame (metres, rad).
+    Returns:
+        (P,) IoU in [0, 1], float32; 0 for degenerate (zero-volume) boxes.
+    """
+    if boxes1.shape != boxes2.shape or boxes1.dim() != 2 or boxes1.shape[-1] != 7:
+        raise ValueError(f'aligned_iou_3d: expected two (P, 7) tensors, got '
+                         f'{tuple(boxes1.shape)} and {tuple(boxes2.shape)}')
+    b1, b2 = boxes1.detach().float(), boxes2.detach().float()
+    if not len(b1):
+        return b1.new_zeros(0)
+    inter_bev = _bev_pair_intersections(b1[:, [0, 2, 3, 5, 6]], b2[:, [0, 2, 3, 5, 6]])
+    top = torch.minimum(b1[:, 1], b2[:, 1])
+    bottom = torch.maximum(b1[:, 1] - b1[:, 4], b2[:, 1] - b2[:, 4])
+    inter = inter_bev * (top - bottom).clamp(min=0)
+    vol1 = b1[:, 3] * b1[:, 4] * b1[:, 5]
+    vol2 = b2[:, 3] * b2[:, 4] * b2[:, 5]
+    iou = inter / (vol1 + vol2 - inter)
+    return torch.where(torch.isfinite(iou), iou, torch.zeros_like(iou)).clamp(0, 1)
 
 
 def image_box_overlap(boxes: np.ndarray,

@@ -174,7 +174,16 @@ class MonoGAEHead(BaseModule):
             depth (:func:`center_weights_by_depth`; ``(1, 2)``: each centre error
             weighed by what it costs in metres, laterally and through the ground
             plane), in this head and the dense head.  None: every object alike.
-        loss_* (dict): loss configs (``loss_kpt``: the keypoints').
+        with_quality (bool): a quality branch per decoder layer predicts the 3D IoU of
+            each query's decoded box with its matched object (:meth:`matched_iou_3d`,
+            the target detached; ``loss_quality``, a sigmoid cross-entropy with the
+            IoU as soft label, on the matched queries only, as FCOS's centerness and
+            IoU-Net's IoU branch); at test time the scores are multiplied by the
+            predicted quality (``test_cfg.quality_score``, default True): 3D boxes
+            are ranked by how well they are placed, which the class score alone does
+            not know.
+        loss_* (dict): loss configs (``loss_kpt``: the keypoints', ``loss_quality``:
+            the quality branch's).
         train_cfg (dict): ``assigner``.
         test_cfg (dict): ``max_per_img`` (top-k), ``score_thr``;
             ``depth_score`` (bool or float, default False): multiply each score by the
@@ -182,7 +191,8 @@ class MonoGAEHead(BaseModule):
             Laplacian scale in metres, ``s`` = 1 for True, else the number (GUPNet / MonoDLE rank 3D boxes this way; the class
             probability stays in ``cls_scores``, see :func:`threshold_scores`);
             ``nms_iou_thr`` (float, optional): per-class NMS of the decoded 2D boxes
-            (duplicates of one object among the queries).
+            (duplicates of one object among the queries); ``quality_score`` (bool,
+            default True): with ``with_quality``, scores x the predicted 3D IoU.
     """
 
     def __init__(self,
@@ -200,6 +210,9 @@ class MonoGAEHead(BaseModule):
                  with_keypoints: bool = False,
                  depth_from_corners: bool = False,
                  center_depth_weighting: Optional[Sequence[float]] = None,
+                 with_quality: bool = False,
+                 loss_quality: dict = dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True,
+                                           loss_weight=1.0),
                  loss_cls: dict = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0,
                                        alpha=0.25, loss_weight=2.0),
                  loss_bbox: dict = dict(type='mmdet.L1Loss', loss_weight=10.0),
@@ -239,6 +252,7 @@ class MonoGAEHead(BaseModule):
                 raise ValueError('center_depth_weighting must be two finite exponents '
                                  f'(p_u, p_v), got {center_depth_weighting!r}')
         self.center_depth_weighting = center_depth_weighting
+        self.with_quality = bool(with_quality)
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
         self.train_cfg.setdefault('assigner', _default_assigner())
@@ -265,6 +279,7 @@ class MonoGAEHead(BaseModule):
         self.loss_angle = MODELS.build(loss_angle)
         self.loss_depth = MODELS.build(loss_depth)
         self.loss_kpt = MODELS.build(loss_kpt) if self.with_keypoints else None
+        self.loss_quality = MODELS.build(loss_quality) if self.with_quality else None
         self.num_skipped_gt = 0
         self._init_layers()
 
@@ -287,6 +302,8 @@ class MonoGAEHead(BaseModule):
             [MLP(c, c, 2 * self.num_angle_bins, 2) for _ in range(n)])
         if self.with_keypoints:
             self.kpt_branches = nn.ModuleList([MLP(c, c, 16, 2) for _ in range(n)])
+        if self.with_quality:  # the 3D IoU of the query's box with its object (logit)
+            self.quality_branches = nn.ModuleList([MLP(c, c, 1, 2) for _ in range(n)])
         self._reset_output_layers()
 
     def _reset_output_layers(self) -> None:
@@ -311,6 +328,10 @@ class MonoGAEHead(BaseModule):
             nn.init.zeros_(last.bias)
             if self.with_keypoints:
                 last = self.kpt_branches[i].layers[-1]
+                nn.init.normal_(last.weight, std=1e-3)
+                nn.init.zeros_(last.bias)
+            if self.with_quality:
+                last = self.quality_branches[i].layers[-1]
                 nn.init.normal_(last.weight, std=1e-3)
                 nn.init.zeros_(last.bias)
             if self.refine_proposals:
@@ -364,6 +385,8 @@ class MonoGAEHead(BaseModule):
             out['corners_log_var'] = depth_out[..., 3]
         if kpt is not None:
             out['kpt'] = kpt
+        if self.with_quality:
+            out['quality'] = self.quality_branches[idx](hidden)[..., 0]
         return out
 
     def ground_depth(self, center: Tensor, height: Tensor, batch_img_metas: List[dict],
@@ -578,6 +601,7 @@ class MonoGAEHead(BaseModule):
                 tgt['kpt'], tgt['kpt_valid'] = keypoint_targets(
                     boxes3d, c2d, cam, ds.metainfo['img_shape'])
             tgt['labels'] = labels
+            tgt['bboxes_3d'] = boxes3d  # bottom-centre boxes of the network input's camera
             gts.append(tgt)
         return gts
 
@@ -629,6 +653,8 @@ class MonoGAEHead(BaseModule):
                 'bboxes_2d')
         if 'kpt' in layer_out:
             keys += ('kpt', 'kpt_valid')
+        if 'quality' in layer_out:
+            keys += ('bboxes_3d',)
         cat = {key: torch.cat([gt[key] for gt in gts]).to(layer_out['cls'].device)
                for key in keys}
         offs = torch.as_tensor(offsets[:-1], dtype=torch.long, device=b_idx.device)
@@ -680,7 +706,34 @@ class MonoGAEHead(BaseModule):
             losses['loss_depth_corners'] = self.loss_depth(
                 sel['depth_corners'], sel['log_var_corners'], tgt['depth'],
                 weight=sel['corners_valid'].float(), avg_factor=num_pos)
+        if 'quality' in sel:
+            iou = self.matched_iou_3d(sel, tgt, b_idx, metas)
+            losses['loss_quality'] = self.loss_quality(
+                sel['quality'][:, None], iou[:, None].to(sel['quality'].dtype),
+                avg_factor=num_pos)
         return losses
+
+    def matched_iou_3d(self, sel: Dict[str, Tensor], tgt: Dict[str, Tensor],
+                       b_idx: Tensor, metas: List[dict]) -> Tensor:
+        """3D IoU (P,) of the matched predictions ``sel`` (decoded as at test time,
+        with the matched object's class for the mean size; detached) with their
+        objects' boxes ``tgt['bboxes_3d']``, in the camera frame of the network input:
+        the target of the quality branch (``with_quality``)."""
+        from monogae.evaluation.overlaps import aligned_iou_3d
+        pred = tgt['bboxes_3d'].new_zeros(len(b_idx), 7)
+        with torch.no_grad():
+            dims = (self.mean_size[tgt['labels']] + sel['dim_res']).clamp(min=1e-2)
+            bins = sel['angle_cls'].argmax(-1)
+            alpha = bin_to_angle(bins, sel['angle_res'].gather(1, bins[:, None])[:, 0],
+                                 self.num_angle_bins)
+            for b in b_idx.unique().tolist():
+                m = b_idx == b
+                cam = as_cam2img_tensor(metas[b]['cam2img'], sel['center'], name='cam2img')
+                pred[m] = decode_boxes(sel['center'][m].float(), sel['lrtb'][m].float(),
+                                       sel['depth'][m].float(), dims[m].float(),
+                                       alpha[m].float(), cam.float(),
+                                       metas[b]['img_shape'])[0]
+        return aligned_iou_3d(pred, tgt['bboxes_3d'])
 
     def loss(self, hidden_states: Tensor, references: Tensor,
              batch_data_samples: List, ground_map: Optional[Tensor] = None,
@@ -768,6 +821,8 @@ class MonoGAEHead(BaseModule):
                 scale = 1.0 if depth_score is True else float(depth_score)
                 sigma = outs['depth_log_var'][b, q].clamp(max=10.0).exp()
                 scores = scores * torch.exp(-scale * sigma)
+            if 'quality' in outs and self.test_cfg.get('quality_score', True):
+                scores = scores * outs['quality'][b, q].sigmoid()
             center, lrtb = outs['center'][b, q], outs['lrtb'][b, q]
             depth = outs['depth'][b, q]
             dims = self.mean_size[labels] + outs['dim_res'][b, q]
