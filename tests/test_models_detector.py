@@ -327,7 +327,9 @@ def test_runner_training_smoke_with_the_schedule_and_runtime_configs(tmp_path):
 
 @pytest.mark.slow
 def test_overfit_fake_frames_3d_boxes():
-    """~150 iterations on 4 fake frames: most objects recovered at 3D IoU > 0.5."""
+    """250 iterations on 4 fake frames: most objects recovered at 3D IoU > 0.5.
+    (At 150 it passed with two threads but not with one, 7 of 14: the thread count
+    changes the float summation order and so the run; 250 passes with both.)"""
     cfg = small_model_cfg()
     cfg.num_queries = 30
     model = build(cfg, seed=0)
@@ -337,7 +339,7 @@ def test_overfit_fake_frames_3d_boxes():
     optim = OptimWrapper(torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-5),
                          clip_grad=dict(max_norm=1.0))
     model.train()
-    for _ in range(150):
+    for _ in range(250):
         model.train_step(copy.deepcopy(batch), optim)
     model.eval()
     with torch.no_grad():
