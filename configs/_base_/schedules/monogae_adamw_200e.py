@@ -5,9 +5,12 @@ train_cfg = dict(type='EpochBasedTrainLoop', max_epochs=max_epochs, val_interval
 val_cfg = dict(type='ValLoop')
 test_cfg = dict(type='TestLoop')
 
+# fused AdamW: one kernel per step instead of one per parameter group and operation
+# (torch >= 2.4 on CPU and CUDA; the same update: tests/test_foundation_optim.py); on
+# the small config's training step x0.91 (tools/benchmark_variants.py, docs/learning.md)
 optim_wrapper = dict(
     type='OptimWrapper',
-    optimizer=dict(type='AdamW', lr=2e-4, weight_decay=1e-5, foreach=True),
+    optimizer=dict(type='AdamW', lr=2e-4, weight_decay=1e-5, fused=True),
     clip_grad=dict(max_norm=0.1, norm_type=2))
 
 param_scheduler = [
