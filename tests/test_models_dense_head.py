@@ -700,3 +700,107 @@ def test_center_depth_weighting_changes_only_the_centre_losses_of_both_heads():
     assert {'loss_center', 'd0.loss_center', 'enc.loss_center'} <= set(base)
     with pytest.raises(ValueError, match='center_depth_weighting'):
         _keypoint_model(center_depth_weighting=(1.0,))
+
+
+def _fine_level_model(**kw):
+    cfg = copy.deepcopy(Config.fromfile(osp.join(ROOT, 'configs',
+                                                 'monogae_r18_synthetic.py')).model)
+    cfg.num_queries = 20
+    cfg.decoder_fine_level = True
+    cfg.update(kw)
+    torch.manual_seed(0)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    return model
+
+
+def test_decoder_fine_level_samples_the_stride_4_map():
+    """decoder_fine_level: the decoder's cross-attention gets the dense head's stride-4
+    map as a fifth value level; a change of that map alone moves the decoder's output,
+    it trains, and padded batches get its mask and valid ratios."""
+    model = _fine_level_model()
+    levels = model.num_feature_levels
+    assert all(layer.cross_attn.num_levels == levels + 1 for layer in model.decoder.layers)
+    model.train()
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    total = sum(v for k, v in losses.items() if 'loss' in k)
+    total.backward()
+    assert torch.isfinite(total)
+    # it trains
+    grad = model.decoder.layers[0].cross_attn.value_proj.weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+
+    # the appended level: shapes, start index, valid ratios, its tokens = the map's
+    enc_shapes = torch.tensor([[8, 16], [4, 8], [2, 4], [1, 2]])
+    dec = dict(memory=torch.zeros(2, int(enc_shapes.prod(1).sum()), 4),
+               spatial_shapes=enc_shapes,
+               level_start_index=torch.tensor([0, 128, 160, 168]),
+               valid_ratios=torch.ones(2, 4, 2), memory_mask=None)
+    feat = torch.randn(2, 16 * 32, 4)
+    out = model.append_value_level(dec, feat, (16, 32))
+    assert out['spatial_shapes'].tolist()[-1] == [16, 32]
+    assert out['level_start_index'].tolist() == [0, 128, 160, 168, 170]
+    assert torch.equal(out['memory'][:, 170:], feat) and out['valid_ratios'].shape == (2, 5, 2)
+    # padded batch: input mask (1 = padding) -> mask and valid ratio of the new level
+    mask = torch.zeros(2, 64, 128)
+    mask[1, :, 96:] = 1
+    mask[1, 40:] = 1
+    dec.update(input_mask=mask, memory_mask=torch.zeros(2, 170, dtype=torch.bool))
+    out = model.append_value_level(dec, feat, (16, 32))
+    m = out['memory_mask'][:, 170:].view(2, 16, 32)
+    assert not m[0].any() and m[1, :, 24:].all() and m[1, 10:].all() and not m[1, :10, :24].any()
+    assert torch.allclose(out['valid_ratios'][1, -1], torch.tensor([0.75, 0.625]))
+
+    # test time: the fine map reaches the decoder's output
+    model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    seen = {}
+
+    def grab(module, args, kwargs, output):
+        seen['value_len'] = kwargs['value'].shape[1]
+    hook = model.decoder.layers[-1].cross_attn.register_forward_hook(grab, with_kwargs=True)
+    with torch.no_grad():
+        head_in, _ = model._run(data['inputs'], data['data_samples'])
+    hook.remove()
+    dense = head_in['dense_outs']
+    n_fine = dense['grid'][0] * dense['grid'][1]
+    assert dense['grid'] == (HW[0] // 4, HW[1] // 4)
+    assert seen['value_len'] == sum(h * w for h, w in
+                                    [(8, 16), (4, 8), (2, 4), (1, 2)]) + n_fine
+    with pytest.raises(ValueError, match='fine_feature_index'):
+        _fine_level_model(fine_feature_index=None,
+                          proposal_head=dict(type='DenseProposalHead', level=0))
+
+
+
+def test_decoder_fine_level_changes_the_decoder_output_only():
+    """With the option the decoder's output depends on the tokens of the appended level
+    (the same queries and references: only those tokens are changed); without it the
+    level is not appended."""
+    batch = make_fake_batch(1, HW, num_objects=(2, ), seed=4)
+    for fine_level in (True, False):
+        model = _fine_level_model(decoder_fine_level=fine_level)
+        model.eval()
+        with torch.no_grad():  # spread the attention over the levels and points
+            for layer in model.decoder.layers:
+                layer.cross_attn.attention_weights.weight.normal_(std=0.5)
+        data = model.data_preprocessor(copy.deepcopy(batch), False)
+        calls = []
+        orig = model.append_value_level
+
+        def scaled(dec_in, feat, grid, orig=orig, calls=calls):
+            calls.append(grid)
+            return orig(dec_in, feat * 3.0 + 1.0, grid)
+        with torch.no_grad():
+            a, _ = model._run(data['inputs'], data['data_samples'])
+            model.append_value_level = scaled
+            b, _ = model._run(data['inputs'], data['data_samples'])
+        assert torch.equal(a['dense_outs']['cls'], b['dense_outs']['cls'])
+        if fine_level:
+            assert calls == [(HW[0] // 4, HW[1] // 4)]
+            assert not torch.allclose(a['hidden_states'], b['hidden_states'])
+        else:
+            assert calls == []
+            assert torch.equal(a['hidden_states'], b['hidden_states'])

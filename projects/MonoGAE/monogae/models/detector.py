@@ -102,6 +102,14 @@ class MonoGAE(Base3DDetector):
             stride-4 stage, with ``out_indices`` starting at 0) that bypasses the neck
             and goes to the proposal head (its ``fine_channels``: dense predictions
             on a finer grid).  The neck gets the other outputs.
+        decoder_fine_level (bool): the decoder's deformable cross-attention also
+            samples the proposal head's fine map (the stride-4 grid of
+            ``fine_feature_index``, ``embed_dims`` channels), as one more level after
+            the neck's: the layers that refine the projected centre see the finest
+            features (the ground-plane depth follows the centre's v to a fraction of
+            a stride-8 cell).  The decoder's ``cross_attn_cfg.num_levels`` must be
+            ``num_feature_levels`` (it is raised by one here).  Needs a
+            ``proposal_head`` with ``fine_channels``.
         denoising (dict, optional): query denoising in training (DN-DETR / DINO;
             :mod:`monogae.models.denoising`): ``num_groups``, ``center_noise``,
             ``extent_noise``, ``loss_weight``; needs a ``proposal_head`` and
@@ -136,6 +144,7 @@ class MonoGAE(Base3DDetector):
                  fine_feature_index: Optional[int] = None,
                  ground_prior: Optional[str] = None,
                  denoising: Optional[dict] = None,
+                 decoder_fine_level: bool = False,
                  cnn_autocast: Optional[str] = None,
                  train_cfg: Optional[dict] = None,
                  test_cfg: Optional[dict] = None,
@@ -155,6 +164,17 @@ class MonoGAE(Base3DDetector):
         encoder.setdefault('type', 'VisualEncoder')
         decoder = dict(copy.deepcopy(decoder))
         decoder.setdefault('type', 'GroundGuidedDecoder')
+        self.decoder_fine_level = bool(decoder_fine_level)
+        if self.decoder_fine_level:
+            layer_cfg = decoder.setdefault('layer_cfg', {})
+            cross = dict(layer_cfg.get('cross_attn_cfg', {}))
+            if cross.get('num_levels', 4) != num_feature_levels:
+                raise ValueError('MonoGAE(decoder_fine_level=True): the decoder\'s '
+                                 f"cross_attn_cfg.num_levels ({cross.get('num_levels', 4)}) "
+                                 f'must equal num_feature_levels ({num_feature_levels}); '
+                                 'the fine level is added to it')
+            cross['num_levels'] = num_feature_levels + 1
+            layer_cfg['cross_attn_cfg'] = cross
         self.encoder = MODELS.build(encoder)
         self.decoder = MODELS.build(decoder)
         self.ground_module = MODELS.build(ground_module) if ground_module is not None \
@@ -210,6 +230,9 @@ class MonoGAE(Base3DDetector):
                 getattr(self.proposal_head, 'fine_channels', None) is None):
             raise ValueError('MonoGAE: fine_feature_index needs a proposal_head with '
                              'fine_channels (the head that uses the fine feature)')
+        if self.decoder_fine_level and fine_feature_index is None:
+            raise ValueError('MonoGAE(decoder_fine_level=True) needs fine_feature_index '
+                             'and a proposal_head with fine_channels (the fine map)')
         if getattr(self.bbox_head, 'refine_proposals', False) and \
                 self.proposal_head is None:
             raise ValueError('MonoGAE: bbox_head.refine_proposals=True needs a '
@@ -354,8 +377,34 @@ class MonoGAE(Base3DDetector):
                    valid_ratios=valid_ratios)
         dec = dict(memory_mask=mask_flat, spatial_shapes=spatial_shapes,
                    level_start_index=level_start_index, valid_ratios=valid_ratios)
+        if masks is not None:
+            dec['input_mask'] = masks
         ground = dict(mask=lvl_masks[self.ground_level] if masks is not None else None)
         return enc, dec, ground
+
+    @staticmethod
+    def append_value_level(dec_in: Dict, feat: Tensor, grid: Tuple[int, int]) -> Dict:
+        """The decoder inputs ``dec_in`` with one more value level for its deformable
+        cross-attention: ``feat`` (B, h * w, C) tokens of an (h, w) map of the network
+        input (row-major), after the encoder's levels.  Extends ``memory``,
+        ``spatial_shapes``, ``level_start_index``, ``valid_ratios`` and, for padded
+        batches (``input_mask`` (B, H, W), 1 = padding), ``memory_mask``."""
+        h, w = (int(v) for v in grid)
+        out = dict(dec_in)
+        shapes = dec_in['spatial_shapes']
+        out['memory'] = torch.cat([dec_in['memory'], feat], 1)
+        out['level_start_index'] = torch.cat(
+            [dec_in['level_start_index'], shapes.prod(1).sum().reshape(1)])
+        out['spatial_shapes'] = torch.cat([shapes, shapes.new_tensor([[h, w]])])
+        mask = dec_in.get('input_mask')
+        if mask is not None:
+            m = F.interpolate(mask[None], size=(h, w))[0].bool()
+            out['memory_mask'] = torch.cat([dec_in['memory_mask'], m.flatten(1)], 1)
+            ratio = _get_valid_ratio(m)[:, None]
+        else:
+            ratio = dec_in['valid_ratios'].new_ones(feat.shape[0], 1, 2)
+        out['valid_ratios'] = torch.cat([dec_in['valid_ratios'], ratio], 1)
+        return out
 
     def ground_prior_planes(self, batch_data_samples: Optional[List],
                             like: Tensor) -> Optional[Tensor]:
@@ -523,6 +572,10 @@ class MonoGAE(Base3DDetector):
                            gts=gts)
         tmp_dec_in, head_in = self.pre_decoder(**enc_out)
         dec_in.update(tmp_dec_in)
+        if self.decoder_fine_level:
+            dense = head_in['dense_outs']
+            dec_in = self.append_value_level(dec_in, dense['feat'], dense['grid'])
+        dec_in.pop('input_mask', None)
         dec_in.update(ground_embed=ground_out['ground_embed'],
                       ground_pos=ground_out['ground_pos'],
                       ground_mask=ground_out['ground_mask'])
