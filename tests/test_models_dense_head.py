@@ -206,13 +206,16 @@ def test_paper_config_two_stage_option_builds_and_trains_one_step(fine):
     if fine:  # the README's stride-4 option of the paper config
         cfg.merge_from_dict({'model.backbone.out_indices': (0, 1, 2, 3),
                              'model.fine_feature_index': 0,
-                             'model.proposal_head.fine_channels': 256})
+                             'model.proposal_head.fine_channels': 256,
+                             'model.decoder_fine_level': True})
     model_cfg = copy.deepcopy(cfg.model)
     model_cfg.backbone.init_cfg = None  # nothing is downloaded in tests
     model = MODELS.build(model_cfg)
     model.init_weights()
     assert model.proposal_head is not None and model.ground_prior == 'denorm'
     assert (model.proposal_head.fine_channels == 256) == fine
+    assert model.decoder_fine_level == fine
+    assert model.decoder.layers[0].cross_attn.num_levels == 4 + fine
     assert model.num_queries == 100 and model.decoder.num_layers == 3
     model.train()
     batch = make_fake_batch(1, HW, num_objects=(2, ), seed=0)
