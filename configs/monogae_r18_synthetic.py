@@ -37,6 +37,12 @@ model = dict(
     # 2400 steps at 320x192, at the same step time)
     backbone=dict(out_indices=(0, 1, 2, 3)),
     fine_feature_index=0,
+    # the decoder's deformable cross-attention also samples that stride-4 map (a fifth
+    # level): the layers that refine the projected centre see the finest features
+    # (docs/learning.md, rows FL: Car AP3D 15.80 -> 20.65 / 17.78 for two training
+    # seeds, with flip TTA 16.93 -> 27.96 / 19.31; depth at 30-60 m 0.93 -> 0.78 /
+    # 0.81 m; x1.18 step time)
+    decoder_fine_level=True,
     proposal_head=dict(type='DenseProposalHead', level=0, reg_radius=1,
                        depth_bias_init=40.0,
                        fine_channels=32),  # half-width ResNet-18: 32 channels at 1/4

@@ -6,4 +6,5 @@ _base_ = ['../monogae_r18_synthetic.py']
 model = dict(
     backbone=dict(out_indices=(1, 2, 3)),
     fine_feature_index=None,
+    decoder_fine_level=False,  # no stride-4 map to attend to
     proposal_head=dict(fine_channels=None))
