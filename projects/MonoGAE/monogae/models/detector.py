@@ -48,6 +48,11 @@ def _get_valid_ratio(mask: Tensor) -> Tensor:
     return torch.stack([valid_w.float() / w, valid_h.float() / h], -1)
 
 
+def _level_mask(masks: Tensor, h: int, w: int) -> Tensor:
+    """(B, H, W) input padding mask (1 = padding) -> (B, h, w) bool mask of a level."""
+    return F.interpolate(masks[None], size=(h, w))[0].bool()
+
+
 def undo_camera_perturbation(res3d, res2d, meta):
     """Map predictions made on an ``ExtrinsicPerturbation``-ed image back to the camera
     of the annotations (in place).
@@ -352,7 +357,7 @@ class MonoGAE(Base3DDetector):
         for lvl, feat in enumerate(feats):
             b, c, h, w = feat.shape
             if masks is not None:
-                m = F.interpolate(masks[None], size=(h, w))[0].bool()
+                m = _level_mask(masks, h, w)
                 pos = self.positional_encoding(m)
                 mask_flat.append(m.flatten(1))
                 lvl_masks.append(m)
@@ -398,7 +403,7 @@ class MonoGAE(Base3DDetector):
         out['spatial_shapes'] = torch.cat([shapes, shapes.new_tensor([[h, w]])])
         mask = dec_in.get('input_mask')
         if mask is not None:
-            m = F.interpolate(mask[None], size=(h, w))[0].bool()
+            m = _level_mask(mask, h, w)
             out['memory_mask'] = torch.cat([dec_in['memory_mask'], m.flatten(1)], 1)
             ratio = _get_valid_ratio(m)[:, None]
         else:
