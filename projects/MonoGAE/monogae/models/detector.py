@@ -36,6 +36,7 @@ from torch import Tensor, nn
 from torch.nn.init import normal_
 
 from .denoising import check_denoising_cfg, denoising_attn_mask
+from .hybrid import check_one_to_many_cfg, hybrid_attn_mask
 
 __all__ = ['MonoGAE']
 
@@ -119,6 +120,13 @@ class MonoGAE(Base3DDetector):
             :mod:`monogae.models.denoising`): ``num_groups``, ``center_noise``,
             ``extent_noise``, ``loss_weight``; needs a ``proposal_head`` and
             ``bbox_head.refine_proposals``.  None: off.  Test time is unchanged.
+        one_to_many (dict, optional): hybrid matching in training (H-DETR;
+            :mod:`monogae.models.hybrid`): a second set of ``num_queries`` selected
+            queries, hidden from the one-to-one queries in self-attention, matched to
+            the ground truth repeated ``repeat`` times (losses ``o2m.*`` times
+            ``loss_weight``); needs a ``proposal_head`` and
+            ``bbox_head.refine_proposals``, and excludes ``denoising``.  None: off.
+            Test time is unchanged.
         cnn_autocast (str, optional): ``'bf16'`` runs backbone and neck under bf16
             autocast on CPU (training and inference; their outputs are cast back to
             float32, the transformer, heads and losses stay in float32); None: fp32.
@@ -149,6 +157,7 @@ class MonoGAE(Base3DDetector):
                  fine_feature_index: Optional[int] = None,
                  ground_prior: Optional[str] = None,
                  denoising: Optional[dict] = None,
+                 one_to_many: Optional[dict] = None,
                  decoder_fine_level: bool = False,
                  cnn_autocast: Optional[str] = None,
                  train_cfg: Optional[dict] = None,
@@ -249,6 +258,16 @@ class MonoGAE(Base3DDetector):
             raise ValueError('MonoGAE: denoising needs a proposal_head and '
                              'bbox_head.refine_proposals=True (its queries are made '
                              'like the selected proposals)')
+        self.one_to_many = check_one_to_many_cfg(one_to_many)
+        if self.one_to_many is not None:
+            if not (self.proposal_head is not None and
+                    getattr(self.bbox_head, 'refine_proposals', False)):
+                raise ValueError('MonoGAE: one_to_many needs a proposal_head and '
+                                 'bbox_head.refine_proposals=True (its queries are '
+                                 'selected proposals)')
+            if self.denoising is not None:
+                raise ValueError('MonoGAE: one_to_many and denoising cannot be combined '
+                                 '(each appends its own queries); choose one')
         self._last_ground_shape: Optional[Tuple[int, int]] = None
         self._channels_last = False
         self._inference_only = False
@@ -506,6 +525,8 @@ class MonoGAE(Base3DDetector):
                        reference_lrtb=sel['reference_lrtb'])
             if self.training and self.denoising is not None and gts is not None:
                 self._add_denoising_queries(dec, head_in, dense, gts, metas)
+            if self.training and self.one_to_many is not None and gts is not None:
+                self._add_one_to_many_queries(dec, head_in, dense)
             return dec, head_in
         bsz = memory.shape[0]
         query_pos, query = torch.split(self.query_embedding.weight, self.embed_dims, dim=1)
@@ -534,6 +555,22 @@ class MonoGAE(Base3DDetector):
         head_in['dn'] = dict(num_matching=num_matching, b_idx=dn['b_idx'],
                              q_idx=dn['q_idx'], g_idx=dn['g_idx'],
                              loss_weight=cfg['loss_weight'])
+
+    def _add_one_to_many_queries(self, dec: Dict, head_in: Dict, dense: Dict) -> None:
+        """Append the one-to-many set (the top ``one_to_many.num_queries`` cells)
+        to the selected queries (in place), with the decoder's ``self_attn_mask``
+        that keeps the two sets apart and ``o2m`` for the head's loss."""
+        cfg = self.one_to_many
+        extra = self.proposal_head.select_queries(dense, cfg['num_queries'])
+        num_matching = dec['query'].shape[1]
+        for key in ('query', 'query_pos', 'reference_points', 'reference_lrtb'):
+            dec[key] = torch.cat([dec[key], extra[key]], 1)
+        head_in['proposals'] = {k: torch.cat([v, extra['proposals'][k]], 1)
+                                for k, v in head_in['proposals'].items()}
+        dec['self_attn_mask'] = hybrid_attn_mask(
+            num_matching, extra['query'].shape[1], device=dec['query'].device)
+        head_in['o2m'] = dict(num_matching=num_matching, repeat=cfg['repeat'],
+                              loss_weight=cfg['loss_weight'])
 
     def forward_decoder(self, query: Tensor, query_pos: Tensor, memory: Tensor,
                         memory_mask: Optional[Tensor], reference_points: Tensor,

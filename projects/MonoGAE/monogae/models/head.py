@@ -51,6 +51,7 @@ from mmengine.model import BaseModule
 from mmengine.structures import InstanceData
 from torch import Tensor, nn
 
+from .hybrid import repeat_targets
 from .coder import (as_cam2img_tensor, bin_to_angle, boxes_to_original,
                     center_lrtb_to_xyxy, decode_boxes, depth_to_logit, encode_targets)
 
@@ -739,30 +740,39 @@ class MonoGAEHead(BaseModule):
              batch_data_samples: List, ground_map: Optional[Tensor] = None,
              gts: Optional[List[Dict[str, Tensor]]] = None,
              proposals: Optional[Dict[str, Tensor]] = None,
-             dn: Optional[Dict] = None) -> Dict[str, Tensor]:
+             dn: Optional[Dict] = None,
+             o2m: Optional[Dict] = None) -> Dict[str, Tensor]:
         """Losses of the last layer (``loss_*``) and auxiliary layers (``d{i}.loss_*``).
         ``gts``: the batch's targets from :meth:`_collect_gt` when the caller has them
         already (the detector encodes them once for this head and its proposal head).
-        ``dn``: the detector's query denoising (see :meth:`loss_by_feat`)."""
+        ``dn``, ``o2m``: the detector's query denoising and one-to-many set (see
+        :meth:`loss_by_feat`)."""
         outs = self(hidden_states, references, ground_map=ground_map,
                     batch_img_metas=[ds.metainfo for ds in batch_data_samples],
                     proposals=proposals)
-        return self.loss_by_feat(outs, batch_data_samples, gts=gts, dn=dn)
+        return self.loss_by_feat(outs, batch_data_samples, gts=gts, dn=dn, o2m=o2m)
 
     def loss_by_feat(self, outs: Dict[str, Tensor], batch_data_samples: List,
                      gts: Optional[List[Dict[str, Tensor]]] = None,
-                     dn: Optional[Dict] = None) -> Dict[str, Tensor]:
+                     dn: Optional[Dict] = None,
+                     o2m: Optional[Dict] = None) -> Dict[str, Tensor]:
         """Hungarian-matched losses per layer.  With ``dn`` (query denoising:
         ``num_matching``, the fixed assignment ``b_idx``, ``q_idx``, ``g_idx`` of the
         queries after the first ``num_matching``, ``loss_weight``) the matching runs on
         the first ``num_matching`` queries only and the denoising queries get the same
         losses on their own objects (``dn.loss_*``, ``d{i}.dn.loss_*``) times
-        ``loss_weight``."""
+        ``loss_weight``.  With ``o2m`` (hybrid matching: ``num_matching``,
+        ``repeat``, ``loss_weight``) the queries after the first ``num_matching`` are
+        matched by the same assigner to the ground truth repeated ``repeat`` times
+        (``o2m.loss_*``, ``d{i}.o2m.loss_*``, times ``loss_weight``)."""
         if gts is None:
             gts = self._collect_gt(batch_data_samples)
         metas = [ds.metainfo for ds in batch_data_samples]
         num_layers = outs['cls'].shape[0]
+        if dn is not None and o2m is not None:
+            raise ValueError('MonoGAEHead.loss_by_feat: dn and o2m cannot be combined')
         nm = dn['num_matching'] if dn is not None else None
+        gts_rep = repeat_targets(gts, o2m['repeat']) if o2m is not None else None
         losses = dict()
         for i in range(num_layers):
             layer = {k: v[i] for k, v in outs.items()}
@@ -774,6 +784,13 @@ class MonoGAEHead(BaseModule):
                                               dn['g_idx'], gts, metas)
                 losses.update({f'{prefix}dn.{k}': v * dn['loss_weight']
                                for k, v in dn_losses.items()})
+            if o2m is not None:
+                n1 = o2m['num_matching']
+                many = {k: v[:, n1:] for k, v in layer.items()}
+                layer = {k: v[:, :n1] for k, v in layer.items()}
+                many_losses = self.loss_by_layer(many, gts_rep, metas)
+                losses.update({f'{prefix}o2m.{k}': v * o2m['loss_weight']
+                               for k, v in many_losses.items()})
             layer_losses = self.loss_by_layer(layer, gts, metas)
             losses.update({prefix + k: v for k, v in layer_losses.items()})
         return losses
