@@ -351,3 +351,62 @@ def test_create_data_writes_the_file_from_an_existing_info_file(tmp_path, capsys
     assert 'bad_infos_train.pkl' in capsys.readouterr().err
     with pytest.raises(SystemExit):
         tool.main(['camera-ground-points'])  # --info is required
+
+
+@pytest.mark.usefixtures('one_thread')
+def test_ground_depth_candidates_can_sample_the_prior_itself():
+    """``MonoGAE(ground_depth_map='prior')``: the heads' ground-plane candidates sample
+    the camera ground map, not the predicted map: the decoder head's ground depth is
+    the ray-plane depth on the prior (whatever the ground predictor outputs), while the
+    predicted map still gets its loss."""
+    from mmdet3d.registry import MODELS
+    from mmengine import Config
+
+    from monogae.models.testing import make_fake_batch
+    root = osp.dirname(osp.dirname(osp.abspath(__file__)))
+    cfg = copy.deepcopy(Config.fromfile(
+        osp.join(root, 'configs', '_base_', 'models', 'monogae_r18_small.py')).model)
+    cfg.update(num_queries=10, ground_prior='camera_map', ground_depth_map='prior',
+               proposal_head=dict(type='DenseProposalHead', reg_radius=1))
+    cfg.bbox_head.update(depth_from_ground='pred', refine_proposals=True)
+    torch.manual_seed(0)
+    model = MODELS.build(cfg)
+    model.init_weights()
+    batch = make_fake_batch(2, (64, 128), num_objects=(2, 1), seed=0)
+    plane = torch.tensor([0.05, -0.97, -0.2, 6.0])
+    plane[:3] /= plane[:3].norm()
+    tilted = torch.tensor([0.0, -0.99, -0.12, 5.0])
+    tilted[:3] /= tilted[:3].norm()
+    for ds, p in zip(batch['data_samples'], (plane, tilted)):
+        ds.ground_prior_map = p[:, None, None].repeat(1, 4, 8)
+    model.eval()
+    with torch.no_grad():
+        data = model.data_preprocessor(copy.deepcopy(batch), False)
+        head_in, ground_out = model._run(data['inputs'], data['data_samples'])
+        # the map of the candidates is the prior, not the prediction
+        torch.testing.assert_close(head_in['ground_map'][0, :, 2, 3], plane)
+        torch.testing.assert_close(head_in['ground_map'][1, :, 0, 0], tilted)
+        assert not torch.allclose(ground_out['ground_map'], head_in['ground_map'])
+        model.ground_module.pred_out.bias.add_(0.3)  # a different predicted map...
+        head_in2, ground_out2 = model._run(data['inputs'], data['data_samples'])
+        assert not torch.allclose(ground_out2['ground_map'], ground_out['ground_map'])
+        # ... leaves the candidates as they are
+        torch.testing.assert_close(head_in2['ground_map'], head_in['ground_map'])
+        # the head's ground depth from that map is the one on the frame's prior plane
+        metas = [ds.metainfo for ds in data['data_samples']]
+        center = torch.tensor([[0.3, 0.7], [0.6, 0.8]])[None, None].repeat(1, 2, 1, 1)
+        height = torch.full((1, 2, 2), 1.5)
+        got, _ = model.bbox_head.ground_depth(center, height, metas, head_in['ground_map'])
+        model.bbox_head.depth_from_ground = 'denorm'
+        for b, p in enumerate((plane, tilted)):
+            metas[b] = dict(metas[b], denorm=p.tolist())
+        ref, _ = model.bbox_head.ground_depth(center, height, metas)
+        model.bbox_head.depth_from_ground = 'pred'
+        torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-4)
+    model.train()
+    data = model.data_preprocessor(copy.deepcopy(batch), True)
+    losses = model.loss(data['inputs'], data['data_samples'])
+    assert 'loss_ground' in losses and torch.isfinite(losses['loss_ground'])
+    cfg.ground_prior = None
+    with pytest.raises(ValueError, match='ground_depth_map'):
+        MODELS.build(cfg)

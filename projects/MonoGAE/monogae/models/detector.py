@@ -138,6 +138,15 @@ class MonoGAE(Base3DDetector):
             points of the camera's training annotations, also at test time; see
             :mod:`monogae.ground.camera_prior`); None starts from the module's fixed
             offset.
+        ground_depth_map (str): the plane map that the ground-plane depth candidates
+            of the heads (``bbox_head.depth_from_ground='pred'`` and the proposal
+            head) sample: ``'pred'`` (default) the ground module's predicted map,
+            ``'prior'`` the prior itself (``ground_prior``: the camera ground map or
+            the calibrated plane, also at test time), while the predicted map still
+            trains the ground branch.  With ``ground_prior='camera_map'`` the
+            candidate then uses the ground that the camera's training annotations
+            measured (docs/learning.md: with the true centre and height, its median
+            depth error at 30-60 m is 0.22 m against 0.76 m from the predicted map).
     """
 
     def __init__(self,
@@ -159,6 +168,7 @@ class MonoGAE(Base3DDetector):
                  denoising: Optional[dict] = None,
                  one_to_many: Optional[dict] = None,
                  decoder_fine_level: bool = False,
+                 ground_depth_map: str = 'pred',
                  cnn_autocast: Optional[str] = None,
                  train_cfg: Optional[dict] = None,
                  test_cfg: Optional[dict] = None,
@@ -216,6 +226,13 @@ class MonoGAE(Base3DDetector):
             raise ValueError(f"ground_prior must be None, 'denorm' or 'camera_map', got "
                              f'{ground_prior!r}')
         self.ground_prior = ground_prior
+        if ground_depth_map not in ('pred', 'prior'):
+            raise ValueError("ground_depth_map must be 'pred' or 'prior', got "
+                             f'{ground_depth_map!r}')
+        if ground_depth_map == 'prior' and ground_prior is None:
+            raise ValueError("MonoGAE(ground_depth_map='prior') needs a ground_prior "
+                             "('camera_map' or 'denorm')")
+        self.ground_depth_map = ground_depth_map
         if cnn_autocast not in (None, 'bf16'):
             raise ValueError(f"cnn_autocast must be None or 'bf16', got {cnn_autocast!r}")
         self.cnn_autocast = cnn_autocast
@@ -606,11 +623,14 @@ class MonoGAE(Base3DDetector):
             mlvl_feats, prior=self.ground_prior_planes(batch_data_samples, mlvl_feats[0]),
             **ground_in)
         enc_out = self.forward_encoder(**enc_in)
+        # the plane map of the heads' ground-plane depth candidates
+        depth_map = ground_out.get('prior_map' if self.ground_depth_map == 'prior'
+                                   else 'ground_map')
         if self.proposal_head is not None:
             enc_out.update(spatial_shapes=enc_in['spatial_shapes'],
                            level_start_index=enc_in['level_start_index'],
                            batch_data_samples=batch_data_samples,
-                           ground_map=ground_out.get('ground_map'), fine_feat=fine_feat,
+                           ground_map=depth_map, fine_feat=fine_feat,
                            gts=gts)
         tmp_dec_in, head_in = self.pre_decoder(**enc_out)
         dec_in.update(tmp_dec_in)
@@ -623,7 +643,7 @@ class MonoGAE(Base3DDetector):
                       ground_mask=ground_out['ground_mask'])
         head_in.update(self.forward_decoder(**dec_in))
         if getattr(self.bbox_head, 'depth_from_ground', None) is not None:
-            head_in['ground_map'] = ground_out.get('ground_map')
+            head_in['ground_map'] = depth_map
         return head_in, ground_out
 
     def _run(self, batch_inputs, batch_data_samples, gts=None):

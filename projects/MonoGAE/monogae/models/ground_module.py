@@ -181,7 +181,9 @@ class GroundFeatureModule(BaseModule):
         Returns dict:
             ``ground_feat`` f_G (B, C, Hg, Wg); ``ground_embed`` (B, Hg*Wg, C);
             ``ground_pos`` (B, Hg*Wg, C); ``ground_mask`` (B, Hg*Wg) bool or None;
-            ``ground_map`` (B, 4|1, Hg, Wg) or None (predictor off).
+            ``ground_map`` (B, 4|1, Hg, Wg) or None (predictor off);
+            ``prior_map`` (B, 4|1, Hg, Wg): the prior on the grid (what the residual
+            is added to), or None without a prior or predictor.
         """
         fused = self.fuse(mlvl_feats)
         feat = self.convs(fused)
@@ -196,7 +198,7 @@ class GroundFeatureModule(BaseModule):
         flat_mask = mask.flatten(1) if mask is not None else None
         if self.with_ground_encoder:
             embed = self.encoder(query=embed, query_pos=pos, key_padding_mask=flat_mask)
-        ground_map = None
+        ground_map = prior_map = None
         if self.with_ground_predictor:
             raw = self.pred_out(self.predictor(feat))
             if prior is not None and (not torch.is_tensor(prior) or prior.dim() == 4):
@@ -209,8 +211,10 @@ class GroundFeatureModule(BaseModule):
             else:
                 offset = self.map_offset.view(1, -1, 1, 1)
             ground_map = raw * self.map_scale.view(1, -1, 1, 1) + offset
+            if prior is not None:
+                prior_map = offset.expand(b, -1, h, w)
         return dict(ground_feat=feat, ground_embed=embed, ground_pos=pos,
-                    ground_mask=flat_mask, ground_map=ground_map)
+                    ground_mask=flat_mask, ground_map=ground_map, prior_map=prior_map)
 
     def _prior_maps(self, prior: Union[Tensor, Sequence[Tensor]], b: int, h: int, w: int,
                     like: Tensor) -> Tensor:
