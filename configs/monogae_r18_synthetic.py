@@ -46,8 +46,14 @@ model = dict(
     proposal_head=dict(type='DenseProposalHead', level=0, reg_radius=1,
                        depth_bias_init=40.0,
                        fine_channels=32),  # half-width ResNet-18: 32 channels at 1/4
-    # the plane map is a residual on the frame's calibrated plane (denorm)
-    ground_prior='denorm',
+    # the camera ground prior (monogae.ground.camera_prior; see the pipelines below):
+    # the plane map is a residual on the camera ground map, and the ground-plane depth
+    # candidates of both heads sample that map itself (docs/learning.md, rows CPD: Car
+    # AP3D 20.65 / 17.78 -> 21.82 / 21.38 for two training seeds, flip TTA 27.96 /
+    # 19.31 -> 29.90 / 25.85, after the same 2400 steps; with the true projected centre
+    # the camera map's depth is 0.22 m off at 30-60 m, the predicted map's 0.76 m)
+    ground_prior='camera_map',
+    ground_depth_map='prior',
     # test time: scores x depth confidence exp(-sigma) (3D boxes ranked by how sure
     # their depth is) and per-class 2D NMS of duplicate queries (docs/learning.md)
     test_cfg=dict(max_per_img=50, score_thr=0.05, depth_score=True, nms_iou_thr=0.5))
@@ -70,8 +76,27 @@ train_pipeline[2]['scale'] = input_size
 test_pipeline = _base_.test_pipeline
 assert test_pipeline[1]['type'] == 'ResizeMono3D', test_pipeline[1]
 test_pipeline[1]['scale'] = input_size
-train_dataloader = dict(batch_size=2, dataset=dict(pipeline=train_pipeline))
-val_dataloader = dict(dataset=dict(pipeline=test_pipeline))
+
+# The camera ground prior: a roadside camera does not move, so the bottom centres of the
+# objects of all its training frames measure the ground it sees.  tools/create_data.py
+# writes them per camera (dair_v2x_i_camera_ground_points.pkl beside the info files,
+# training split only); GenerateCameraGroundPrior (after the last augmentation) turns
+# them into the camera ground map of each frame (a training frame's without its own
+# objects; a camera without points: its calibrated plane).  The plane-map loss then
+# supervises only the cells a frame's own objects refine (refined_cells_only):
+# elsewhere the frame's target is the calibrated plane, which would pull the map away
+# from the camera's measured ground.  configs/experiments/r18_synthetic_denorm_prior.py
+# is the same config on the calibrated plane alone.
+prior_step = dict(type='GenerateCameraGroundPrior', stride={{_base_.ground_map_stride}})
+assert train_pipeline[4]['type'] == 'GenerateGroundPlaneMap', train_pipeline[4]
+train_pipeline[4]['refined_cells_only'] = True
+train_pipeline.insert(-1, prior_step)
+test_pipeline.insert(-1, prior_step)
+camera_ground_points = 'dair_v2x_i_camera_ground_points.pkl'  # relative to data_root
+train_dataloader = dict(batch_size=2, dataset=dict(
+    pipeline=train_pipeline, camera_ground_points=camera_ground_points))
+val_dataloader = dict(dataset=dict(pipeline=test_pipeline,
+                                   camera_ground_points=camera_ground_points))
 test_dataloader = val_dataloader
 
 # short CPU schedule: higher lr, 60 epochs, decay at 40 and 52

@@ -68,6 +68,9 @@ def test_inferencer_on_arrays(tiny):
 def test_inferencer_errors(tiny, tmp_path):
     from monogae.apis import CalibrationError, InferenceError, MonoGAEInferencer
     d, cfg, ckpt = tiny
+    # the small config builds the camera ground prior: it needs the calibrated plane
+    with pytest.raises(InferenceError, match='GenerateCameraGroundPrior.*denorm'):
+        MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'))
     with pytest.raises(InferenceError, match='checkpoint not found'):
         MonoGAEInferencer(cfg, str(tmp_path / 'none.pth'), cam2img=np.eye(3))
     bad = tmp_path / 'bad.pth'
@@ -84,7 +87,8 @@ def test_inferencer_errors(tiny, tmp_path):
         MonoGAEInferencer(cfg, ckpt, cam2img=str(js))
     with pytest.raises(CalibrationError, match='denorm'):
         MonoGAEInferencer(cfg, ckpt, cam2img=np.eye(3), denorm=[0, 0, 0, 1])
-    inf = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'))
+    inf = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'),
+                            denorm=str(d / 'denorm.txt'))
     with pytest.raises(InferenceError, match='HxWx3'):
         inf([np.zeros((10, 10), np.uint8)])
 
@@ -109,7 +113,8 @@ def test_infer_tool_on_a_folder(tiny, tmp_path):
     assert (out / 'kitti' / '000001.txt').read_text().count('\n') == len(res['000001']['scores'])
     assert (out / 'vis' / '000000_boxes.png').exists()
     proc = subprocess.run([sys.executable, 'tools/infer.py', str(tmp_path / 'missing.jpg'),
-                           '--calib', str(d / 'calib.txt'), '--config', cfg, '--checkpoint',
+                           '--calib', str(d / 'calib.txt'), '--denorm', str(d / 'denorm.txt'),
+                           '--config', cfg, '--checkpoint',
                            ckpt, '--out', str(out)], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode != 0 and 'input not found' in proc.stderr
 
@@ -124,12 +129,13 @@ def test_torchscript_export_matches_the_inferencer(tiny, tmp_path):
     out = tmp_path / 'graph.pt'
     r = subprocess.run([sys.executable, osp.join(ROOT, 'tools', 'export.py'), cfg, ckpt,
                         '--calib', str(d / 'calib.txt'), '--out', str(out),
-                        '--ori-shape', '270', '480'],
+                        '--denorm', str(d / 'denorm.txt'), '--ori-shape', '270', '480'],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert 'max abs difference' in r.stdout and out.is_file()
     graph = torch.jit.load(str(out))
-    inf = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'), score_thr=0.0)
+    inf = MonoGAEInferencer(cfg, ckpt, cam2img=str(d / 'calib.txt'),
+                            denorm=str(d / 'denorm.txt'), score_thr=0.0)
     img = np.random.RandomState(1).randint(0, 255, (270, 480, 3), np.uint8)
     ref = inf(img)[0]
     data = inf.model.data_preprocessor(pseudo_collate([inf._prepare(img, 0, 'x')]), False)
@@ -233,9 +239,10 @@ def test_inferencer_with_the_camera_ground_prior(tiny, tmp_path):
     from monogae.ground.camera_prior import camera_key, save_camera_ground_points
     d, cfg_path, _ = tiny
     cfg = Config.fromfile(cfg_path)
-    pipe = cfg.test_dataloader.dataset.pipeline
-    pipe.insert(len(pipe) - 1, dict(type='GenerateCameraGroundPrior', stride=16))
-    cfg.model.ground_prior = 'camera_map'
+    # the small config builds the camera ground prior (and its test pipeline the map)
+    assert [s['type'] for s in cfg.test_dataloader.dataset.pipeline][-2:] == [
+        'GenerateCameraGroundPrior', 'PackMonoGAEInputs']
+    assert cfg.model.ground_prior == 'camera_map'
     path = str(tmp_path / 'cfg.py')
     cfg.dump(path)
     torch.manual_seed(0)
@@ -255,8 +262,11 @@ def test_inferencer_with_the_camera_ground_prior(tiny, tmp_path):
     lower = prepared[3].max()  # cells inside the triangles carry the lowered ground
     assert float(lower) == pytest.approx(float(den[3]) + 0.5, abs=0.02)
     assert len(inf(img)[0]['scores']) > 0
-    # without the file the pipeline says what is missing
-    with pytest.raises(Exception, match='camera_ground_points'):
-        MonoGAEInferencer(path, ckpt, **kw)(img)
+    # without the file the prior is the calibrated plane (warned)
+    plain = MonoGAEInferencer(path, ckpt, **kw)
+    flat = plain._prepare(img, 0, 'img')['data_samples'].ground_prior_map
+    plane = torch.as_tensor(den / np.linalg.norm(den[:3]), dtype=flat.dtype)
+    torch.testing.assert_close(flat, plane[:, None, None].expand_as(flat))
+    assert len(plain(img)[0]['scores']) > 0
     with pytest.raises(InferenceError, match='missing.pkl'):
         MonoGAEInferencer(path, ckpt, camera_ground_points=str(tmp_path / 'missing.pkl'), **kw)

@@ -228,6 +228,62 @@ def test_synthetic_configs_input_sizes():
         'GenerateCameraGroundPrior', 'PackMonoGAEInputs']
 
 
+def test_small_config_generates_the_camera_ground_prior_once():
+    """The small config's camera ground prior (and its depth candidates on it): one
+    prior step after the augmentations in every pipeline, and in the variants built on
+    it; the calibrated-plane variant has none."""
+    from mmengine.config import Config
+
+    def load(*path):
+        return Config.fromfile(osp.join(ROOT, 'configs', *path))
+
+    for path in (['monogae_r18_synthetic.py'], ['experiments', 'r18_synthetic_480x288.py'],
+                 ['experiments', 'r18_synthetic_camera_prior.py'],
+                 ['monogae_r50_two_stage_camera_prior.py']):
+        cfg = load(*path)
+        assert cfg.model.ground_prior == 'camera_map', path
+        for key in ('train_dataloader', 'val_dataloader', 'test_dataloader'):
+            types = [s['type'] for s in cfg[key].dataset.pipeline]
+            assert types.count('GenerateCameraGroundPrior') == 1, (path, key, types)
+            assert types[-2:] == ['GenerateCameraGroundPrior', 'PackMonoGAEInputs']
+            assert cfg[key].dataset.camera_ground_points == \
+                'dair_v2x_i_camera_ground_points.pkl'
+    assert load('monogae_r18_synthetic.py').model.ground_depth_map == 'prior'
+    assert load('experiments', 'r18_synthetic_camera_prior.py').model.ground_depth_map == \
+        'pred'
+    old = load('experiments', 'r18_synthetic_denorm_prior.py')
+    assert old.model.ground_prior == 'denorm' and old.model.ground_depth_map == 'pred'
+    for key in ('train_dataloader', 'test_dataloader'):
+        types = [s['type'] for s in old[key].dataset.pipeline]
+        assert 'GenerateCameraGroundPrior' not in types
+        assert old[key].dataset.camera_ground_points is None
+    assert 'refined_cells_only' not in old.train_dataloader.dataset.pipeline[4]
+
+
+def test_paper_recipe_of_the_readme_builds_on_the_small_config():
+    """The README's paper recipe on the small config (learnable queries, no ground
+    prior, the stride-8 neck levels) builds and has what it says."""
+    from mmengine.config import Config
+
+    import monogae  # noqa: F401
+    from mmdet3d.registry import MODELS
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
+                                   'r18_synthetic_denorm_prior.py'))
+    cfg.merge_from_dict({
+        'model.proposal_head': None, 'model.ground_prior': None,
+        'model.ground_depth_map': 'pred', 'model.decoder_fine_level': False,
+        'model.fine_feature_index': None, 'model.backbone.out_indices': (1, 2, 3),
+        'model.bbox_head.loss_angle.loss_weight': 1.0,
+        'model.bbox_head.loss_dim.loss_weight': 1.0,
+        'model.bbox_head.refine_proposals': False, 'model.bbox_head.with_keypoints': False,
+        'train_dataloader.batch_size': 8})
+    model = MODELS.build(cfg.model)
+    assert model.proposal_head is None and model.ground_prior is None
+    assert model.query_embedding.num_embeddings == cfg.model.num_queries
+    assert 'GenerateCameraGroundPrior' not in [
+        s['type'] for s in cfg.train_dataloader.dataset.pipeline]
+
+
 def test_tta_stage_is_skipped_without_tta_or_flip():
     """The second evaluation (flip TTA) runs by default, not with --no-tta, and not for
     a model trained with --no-flip (it never saw mirror images)."""

@@ -22,7 +22,7 @@ from monogae.transforms import make_results
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL_CFG = osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py')
-CP_CFG = osp.join(ROOT, 'configs', 'experiments', 'r18_synthetic_camera_prior.py')
+DENORM_CFG = osp.join(ROOT, 'configs', 'experiments', 'r18_synthetic_denorm_prior.py')
 
 
 def _views(boxes, scores, labels, b2d, **fields):
@@ -38,7 +38,7 @@ def _views(boxes, scores, labels, b2d, **fields):
 
 
 def test_flip_tta_pipeline_puts_the_views_before_the_prior_and_packing():
-    cfg = Config.fromfile(SMALL_CFG)
+    cfg = Config.fromfile(DENORM_CFG)  # no camera ground prior
     steps = flip_tta_pipeline(cfg.test_pipeline)
     assert [s['type'] for s in steps[:-1]] == [s['type'] for s in cfg.test_pipeline[:-1]]
     tta = steps[-1]
@@ -46,7 +46,7 @@ def test_flip_tta_pipeline_puts_the_views_before_the_prior_and_packing():
     assert [v['flip_ratio'] for v in tta['transforms'][0]] == [0.0, 1.0]
     assert tta['transforms'][1][0]['type'] == 'PackMonoGAEInputs'
     # the camera ground prior must see the flipped image: it follows the views
-    cp = Config.fromfile(CP_CFG)
+    cp = Config.fromfile(SMALL_CFG)
     steps = flip_tta_pipeline(cp.test_pipeline)
     assert [t[0]['type'] for t in steps[-1]['transforms'][1:]] == \
         ['GenerateCameraGroundPrior', 'PackMonoGAEInputs']
@@ -65,6 +65,7 @@ def test_flip_tta_pipeline_yields_the_image_and_its_mirror_image():
              if s['type'] != 'LoadImageFromFileMono3D']
     r = make_results(5, img_hw=(96, 160), seed=1, with_3d=False)
     r['denorm'] = np.array([0.05, -0.99, 0.1, 6.0], dtype=np.float32)
+    r['ground_points'] = np.zeros((0, 3), np.float32)  # prior: the calibrated plane
     with DefaultScope.overwrite_default_scope('mmdet3d'):
         out = Compose(steps)(copy.deepcopy(r))
     assert len(out['inputs']) == 2 and len(out['data_samples']) == 2

@@ -83,7 +83,9 @@ class MonoGAEInferencer:
             ``tools/create_data.py``), for models with ``ground_prior='camera_map'``:
             the points of this camera (found by ``cam2img`` and ``denorm``) give the
             prior of the plane map; a camera the file does not hold starts from the
-            calibrated plane (warned once).
+            calibrated plane (warned once), and so does every camera when the config
+            builds the prior (``GenerateCameraGroundPrior``, the small config) and no
+            file is given (warned).
     """
 
     def __init__(self, config, checkpoint, cam2img, denorm=None, device='cpu',
@@ -166,6 +168,24 @@ class MonoGAEInferencer:
         pipeline = copy.deepcopy(config.test_dataloader.dataset.pipeline)
         if pipeline and 'Load' in pipeline[0]['type'] and 'Image' in pipeline[0]['type']:
             pipeline = pipeline[1:]  # images come as arrays
+        if self.ground_points is None and any(
+                t.get('type') == 'GenerateCameraGroundPrior' for t in pipeline):
+            # the config builds the camera ground prior: without the training data's
+            # ground points the camera's prior is its calibrated plane
+            if self.denorm is None:
+                raise InferenceError(
+                    "the config's test pipeline builds the camera ground prior "
+                    '(GenerateCameraGroundPrior), which needs the ground plane (denorm) '
+                    'of the camera')
+            import logging
+
+            from mmengine.logging import print_log
+            print_log('MonoGAEInferencer: no camera_ground_points given: the camera '
+                      'ground prior of the config is the calibrated plane (pass the '
+                      "training data's {dataset}_camera_ground_points.pkl for the ground "
+                      "that the camera's annotations measured)",
+                      logger='current', level=logging.WARNING)
+            self.ground_points = np.zeros((0, 3), np.float32)
         self.pipeline = Compose(pipeline)
         self.classes = list(config.get('class_names', None) or
                             config.test_dataloader.dataset.get('metainfo', {}).get('classes', [])
