@@ -553,6 +553,19 @@ class MonoGAE(Base3DDetector):
         return dict(query=query, query_pos=query_pos, memory=memory,
                     reference_points=reference_points), dict()
 
+    @staticmethod
+    def _append_queries(dec: Dict, head_in: Dict, extra: Dict) -> int:
+        """Append the queries ``extra`` (``query``, ``query_pos``, ``reference_points``,
+        ``reference_lrtb``, ``proposals``) after the selected ones in the decoder
+        inputs ``dec`` and the head's ``proposals`` (in place); returns how many
+        queries there were before."""
+        num_matching = dec['query'].shape[1]
+        for key in ('query', 'query_pos', 'reference_points', 'reference_lrtb'):
+            dec[key] = torch.cat([dec[key], extra[key]], 1)
+        head_in['proposals'] = {k: torch.cat([v, extra['proposals'][k]], 1)
+                                for k, v in head_in['proposals'].items()}
+        return num_matching
+
     def _add_denoising_queries(self, dec: Dict, head_in: Dict, dense: Dict,
                                gts: List[Dict[str, Tensor]], metas: List[dict]) -> None:
         """Append the denoising queries to the selected ones (in place)."""
@@ -562,11 +575,7 @@ class MonoGAE(Base3DDetector):
             center_noise=cfg['center_noise'], extent_noise=cfg['extent_noise'])
         if dn is None:  # no object in the batch
             return
-        num_matching = dec['query'].shape[1]
-        for key in ('query', 'query_pos', 'reference_points', 'reference_lrtb'):
-            dec[key] = torch.cat([dec[key], dn[key]], 1)
-        head_in['proposals'] = {k: torch.cat([v, dn['proposals'][k]], 1)
-                                for k, v in head_in['proposals'].items()}
+        num_matching = self._append_queries(dec, head_in, dn)
         dec['self_attn_mask'] = denoising_attn_mask(
             num_matching, cfg['num_groups'], dn['group_size'], device=dec['query'].device)
         head_in['dn'] = dict(num_matching=num_matching, b_idx=dn['b_idx'],
@@ -579,11 +588,7 @@ class MonoGAE(Base3DDetector):
         that keeps the two sets apart and ``o2m`` for the head's loss."""
         cfg = self.one_to_many
         extra = self.proposal_head.select_queries(dense, cfg['num_queries'])
-        num_matching = dec['query'].shape[1]
-        for key in ('query', 'query_pos', 'reference_points', 'reference_lrtb'):
-            dec[key] = torch.cat([dec[key], extra[key]], 1)
-        head_in['proposals'] = {k: torch.cat([v, extra['proposals'][k]], 1)
-                                for k, v in head_in['proposals'].items()}
+        num_matching = self._append_queries(dec, head_in, extra)
         dec['self_attn_mask'] = hybrid_attn_mask(
             num_matching, extra['query'].shape[1], device=dec['query'].device)
         head_in['o2m'] = dict(num_matching=num_matching, repeat=cfg['repeat'],
