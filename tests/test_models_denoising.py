@@ -11,7 +11,8 @@ import monogae.models  # noqa: F401
 from monogae.models.denoising import (check_denoising_cfg, denoising_attn_mask,
                                       noised_references)
 from monogae.models.layers import EfficientMultiheadAttention
-from monogae.models.testing import build_seeded, make_fake_batch, train_losses
+from monogae.models.testing import (build_seeded, extra_query_losses, make_fake_batch,
+                                    train_losses)
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
@@ -85,23 +86,10 @@ def test_matching_losses_do_not_see_the_denoising_queries():
     batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
     base = _model()
     dn = _model(denoising=dict(num_groups=2))
-    dn.load_state_dict(base.state_dict())
-    torch.manual_seed(1)
-    ref = _losses(base, batch)
-    torch.manual_seed(1)
-    got = _losses(dn, batch)
-    for k, v in ref.items():
-        assert torch.allclose(got[k], v, rtol=1e-4, atol=1e-5), (k, got[k], v)
-    extra = sorted(set(got) - set(ref))
-    assert extra and all('dn.loss_' in k for k in extra), extra
+    got = extra_query_losses(base, dn, batch, 'dn')
     for k in ('dn.loss_cls', 'dn.loss_center', 'dn.loss_depth', 'dn.loss_kpt',
               'd0.dn.loss_center'):
         assert k in got and torch.isfinite(got[k]), k
-    # the denoising losses train the decoder
-    dn.zero_grad()
-    sum(v for k, v in got.items() if 'dn.' in k).backward()
-    g = dn.decoder.layers[0].self_attn.attn.in_proj_weight.grad
-    assert g is not None and g.abs().sum() > 0
 
 
 def test_denoising_queries_reconstruct_their_own_objects():

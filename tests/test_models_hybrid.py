@@ -9,7 +9,8 @@ from mmengine import Config
 
 import monogae.models  # noqa: F401
 from monogae.models.hybrid import check_one_to_many_cfg, hybrid_attn_mask, repeat_targets
-from monogae.models.testing import build_seeded, make_fake_batch, train_losses
+from monogae.models.testing import (build_seeded, extra_query_losses, make_fake_batch,
+                                    train_losses)
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
@@ -54,22 +55,10 @@ def test_one_to_one_losses_do_not_see_the_one_to_many_set():
     batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
     base = _model()
     hyb = _model(one_to_many=dict(num_queries=12, repeat=3))
-    hyb.load_state_dict(base.state_dict())
-    torch.manual_seed(1)
-    ref = train_losses(base, batch)
-    torch.manual_seed(1)
-    got = train_losses(hyb, batch)
-    for k, v in ref.items():
-        assert torch.allclose(got[k], v, rtol=1e-4, atol=1e-5), (k, got[k], v)
-    extra = sorted(set(got) - set(ref))
-    assert extra and all('o2m.loss_' in k for k in extra), extra
+    got = extra_query_losses(base, hyb, batch, 'o2m')
     for k in ('o2m.loss_cls', 'o2m.loss_center', 'o2m.loss_depth', 'o2m.loss_kpt',
               'd0.o2m.loss_center'):
         assert k in got and torch.isfinite(got[k]), k
-    hyb.zero_grad()
-    sum(v for k, v in got.items() if 'o2m.' in k).backward()
-    g = hyb.decoder.layers[0].self_attn.attn.in_proj_weight.grad
-    assert g is not None and g.abs().sum() > 0
 
 
 def test_one_to_many_matches_every_copy():

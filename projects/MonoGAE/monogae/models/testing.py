@@ -19,7 +19,8 @@ import torch
 from mmdet3d.structures import CameraInstance3DBoxes, Det3DDataSample, points_cam2img
 from mmengine.structures import InstanceData
 
-__all__ = ['make_fake_batch', 'fake_cam2img', 'ground_branch_outputs']
+__all__ = ['make_fake_batch', 'fake_cam2img', 'ground_branch_outputs', 'build_seeded',
+           'train_losses', 'extra_query_losses']
 
 _SIZES = [(4.2, 1.6, 1.8), (0.8, 1.75, 0.7), (1.8, 1.7, 0.6), (9.0, 3.0, 2.5)]
 
@@ -163,3 +164,26 @@ def train_losses(model, batch: Dict) -> Dict[str, torch.Tensor]:
     model.train()
     data = model.data_preprocessor(copy.deepcopy(batch), True)
     return model.loss(data['inputs'], data['data_samples'])
+
+
+def extra_query_losses(base, variant, batch: Dict, tag: str) -> Dict[str, torch.Tensor]:
+    """Training losses of ``variant`` (``base`` with extra training queries appended
+    after the selected ones, e.g. denoising or a one-to-many set), loaded with
+    ``base``'s weights, checked against ``base``'s: every loss of ``base`` is the same
+    (the extra queries are hidden from the selected ones in self-attention and every
+    other layer is per query), every other loss is a ``{tag}.loss_*`` term, and their
+    sum trains the decoder's self-attention.  Returns ``variant``'s losses."""
+    variant.load_state_dict(base.state_dict())
+    torch.manual_seed(1)
+    ref = train_losses(base, batch)
+    torch.manual_seed(1)
+    got = train_losses(variant, batch)
+    for k, v in ref.items():
+        assert torch.allclose(got[k], v, rtol=1e-4, atol=1e-5), (k, got[k], v)
+    extra = sorted(set(got) - set(ref))
+    assert extra and all(f'{tag}.loss_' in k for k in extra), extra
+    variant.zero_grad()
+    sum(v for k, v in got.items() if f'{tag}.' in k).backward()
+    g = variant.decoder.layers[0].self_attn.attn.in_proj_weight.grad
+    assert g is not None and g.abs().sum() > 0
+    return got
