@@ -11,8 +11,8 @@ import monogae.models  # noqa: F401
 from monogae.models.denoising import (check_denoising_cfg, denoising_attn_mask,
                                       noised_references)
 from monogae.models.layers import EfficientMultiheadAttention
-from monogae.models.testing import (build_seeded, extra_query_losses, make_fake_batch,
-                                    train_losses)
+from monogae.models.testing import (assert_same_test_outputs, build_seeded,
+                                    extra_query_losses, make_fake_batch, train_losses)
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
@@ -134,16 +134,7 @@ def test_test_time_is_unchanged():
     batch = make_fake_batch(1, HW, num_objects=(2, ), seed=2)
     base = _model()
     dn = _model(denoising=dict(num_groups=3))
-    dn.load_state_dict(base.state_dict())
-    outs = []
-    for m in (base, dn):
-        m.eval()
-        with torch.no_grad():
-            data = m.data_preprocessor(copy.deepcopy(batch), False)
-            outs.append(m._forward(data['inputs'], data['data_samples']))
-    for k, v in outs[0].items():
-        if torch.is_tensor(v):
-            assert v.shape == outs[1][k].shape and torch.allclose(v, outs[1][k]), k
+    assert_same_test_outputs(base, dn, batch)
 
 
 def test_bad_settings_are_refused():

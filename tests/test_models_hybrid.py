@@ -9,8 +9,8 @@ from mmengine import Config
 
 import monogae.models  # noqa: F401
 from monogae.models.hybrid import check_one_to_many_cfg, hybrid_attn_mask, repeat_targets
-from monogae.models.testing import (build_seeded, extra_query_losses, make_fake_batch,
-                                    train_losses)
+from monogae.models.testing import (assert_same_test_outputs, build_seeded,
+                                    extra_query_losses, make_fake_batch, train_losses)
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 SMALL = osp.join(ROOT, 'configs', '_base_', 'models', 'monogae_r18_small.py')
@@ -83,16 +83,7 @@ def test_test_time_is_unchanged_and_empty_batches_work():
     batch = make_fake_batch(1, HW, num_objects=(2, ), seed=2)
     base = _model()
     hyb = _model(one_to_many=dict(num_queries=15))
-    hyb.load_state_dict(base.state_dict())
-    outs = []
-    for m in (base, hyb):
-        m.eval()
-        with torch.no_grad():
-            data = m.data_preprocessor(copy.deepcopy(batch), False)
-            outs.append(m._forward(data['inputs'], data['data_samples']))
-    for k, v in outs[0].items():
-        if torch.is_tensor(v):
-            assert v.shape == outs[1][k].shape and torch.allclose(v, outs[1][k]), k
+    assert_same_test_outputs(base, hyb, batch)
     hyb.train()
     losses = train_losses(hyb, make_fake_batch(2, HW, num_objects=(0, 0), seed=5))
     assert 'o2m.loss_cls' in losses

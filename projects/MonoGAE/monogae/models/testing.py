@@ -20,7 +20,7 @@ from mmdet3d.structures import CameraInstance3DBoxes, Det3DDataSample, points_ca
 from mmengine.structures import InstanceData
 
 __all__ = ['make_fake_batch', 'fake_cam2img', 'ground_branch_outputs', 'build_seeded',
-           'train_losses', 'extra_query_losses']
+           'train_losses', 'extra_query_losses', 'assert_same_test_outputs']
 
 _SIZES = [(4.2, 1.6, 1.8), (0.8, 1.75, 0.7), (1.8, 1.7, 0.6), (9.0, 3.0, 2.5)]
 
@@ -187,3 +187,20 @@ def extra_query_losses(base, variant, batch: Dict, tag: str) -> Dict[str, torch.
     g = variant.decoder.layers[0].self_attn.attn.in_proj_weight.grad
     assert g is not None and g.abs().sum() > 0
     return got
+
+
+def assert_same_test_outputs(base, variant, batch: Dict) -> None:
+    """``variant`` loaded with ``base``'s weights gives ``base``'s raw test-time
+    outputs (``_forward``) on ``batch``: an option that only adds training queries or
+    losses leaves inference as it is."""
+    import copy
+    variant.load_state_dict(base.state_dict())
+    outs = []
+    for m in (base, variant):
+        m.eval()
+        with torch.no_grad():
+            data = m.data_preprocessor(copy.deepcopy(batch), False)
+            outs.append(m._forward(data['inputs'], data['data_samples']))
+    for k, v in outs[0].items():
+        if torch.is_tensor(v):
+            assert v.shape == outs[1][k].shape and torch.allclose(v, outs[1][k]), k
