@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from mmdet.models.losses.utils import weight_reduce_loss
 from mmdet.models.task_modules.assigners.match_cost import BaseMatchCost
+from mmdet.utils import reduce_mean
 from mmdet3d.registry import MODELS, TASK_UTILS
 from mmengine.structures import InstanceData
 from torch import Tensor, nn
@@ -83,13 +84,17 @@ class GroundPlaneMapLoss(nn.Module):
                              f'{tuple(mask.shape)}, expected {(pred.shape[0], ) + pred.shape[2:]}')
         mask = mask.bool()
         m = mask[:, None].expand_as(pred)
-        num = m.sum()
-        if num == 0:
-            return pred.sum() * 0.0
         tgt = target[m]
         if not torch.isfinite(tgt).all():
             raise ValueError('GroundPlaneMapLoss: gt_ground_map has non-finite values '
                              'in cells marked valid by gt_ground_mask')
+        # the mean count of valid cells over the training processes (1 process: the
+        # count): with the gradients averaged by DDP the loss is the mean over all
+        # processes' valid cells, as in one process with the whole batch (the counts
+        # differ between frames where only the refined cells are supervised)
+        num = float(reduce_mean(m.sum().to(pred.dtype)))
+        if num == 0:
+            return pred.sum() * 0.0
         return self.loss_weight * (pred[m] - tgt).abs().sum() / num
 
 
