@@ -127,6 +127,7 @@ def test_statistics_per_distance_bin():
         # signed: a farther prediction projects higher (smaller v) below the horizon
         dv = 1000.0 * y_gc * (1 / (z_gt + e) - 1 / z_gt)
         assert s['center_v_bias_median_px'] == pytest.approx(dv, rel=1e-6)
+        assert s['center_u_bias_median_px'] == pytest.approx(0, abs=1e-6)
         assert s['size_bias_median_m'] == pytest.approx(dict(l=0.5, h=0.0, w=0.0))
     heading = {b: (car[b]['heading_median_deg'], car[b]['heading_mod180_median_deg'])
                for b in res['bin_labels']}

@@ -162,3 +162,80 @@ class DistLossMeanHook(Hook):
         vals /= get_world_size()
         for k, v in zip(keys, vals):
             outputs[k] = v.to(outputs[k].dtype)
+
+
+def _find_pipeline(dataset):
+    """The ``Compose`` of ``dataset`` or of the dataset it wraps (``.dataset``)."""
+    seen = 0
+    while dataset is not None and seen < 8:
+        if getattr(dataset, 'pipeline', None) is not None:
+            return dataset.pipeline
+        dataset, seen = getattr(dataset, 'dataset', None), seen + 1
+    raise AttributeError('ProgressiveResizeHook: the training dataset has no pipeline')
+
+
+@HOOKS.register_module()
+class ProgressiveResizeHook(Hook):
+    """Train the first epochs at a smaller input (progressive resizing).
+
+    Before each training epoch, sets the ``scale`` of every ``resize_type`` step of the
+    training pipeline: ``scales[k]`` from epoch ``round(switch_at[k] * max_epochs)`` on
+    (``switch_at[0]`` is 0; the last scale is the config's own input size, the one of
+    the test pipeline).  Every camera parameter follows the resize (``ResizeMono3D``
+    scales ``cam2img``), so the geometry stays exact at each scale.  The scale depends
+    only on the epoch, so a resumed run continues at the right one.  With persistent
+    data-loader workers, the workers are restarted when the scale changes (they hold a
+    copy of the pipeline), as mmdet's ``PipelineSwitchHook`` does.
+
+    Args:
+        scales: (W, H) per phase, smallest first.
+        switch_at: fraction of ``max_epochs`` at which each phase starts (increasing,
+            first 0).
+        resize_type: the class name of the resize step.
+    """
+    priority = 'NORMAL'
+
+    def __init__(self, scales, switch_at, resize_type='ResizeMono3D'):
+        scales = [tuple(int(v) for v in s) for s in scales]
+        switch_at = [float(f) for f in switch_at]
+        if len(scales) != len(switch_at) or not scales:
+            raise ValueError(f'ProgressiveResizeHook: scales ({len(scales)}) and switch_at '
+                             f'({len(switch_at)}) must have the same non-zero length')
+        if switch_at[0] != 0 or any(b <= a for a, b in zip(switch_at, switch_at[1:])) \
+                or switch_at[-1] >= 1:
+            raise ValueError(f'ProgressiveResizeHook: switch_at must start at 0 and increase '
+                             f'below 1, got {switch_at}')
+        if any(len(s) != 2 or min(s) <= 0 for s in scales):
+            raise ValueError(f'ProgressiveResizeHook: scales must be positive (W, H), '
+                             f'got {scales}')
+        self.scales, self.switch_at, self.resize_type = scales, switch_at, resize_type
+        self._current = None
+
+    def scale_at(self, epoch: int, max_epochs: int):
+        """The (W, H) of ``epoch`` (0-based) in a run of ``max_epochs``."""
+        k = 0
+        for i, f in enumerate(self.switch_at):
+            if epoch >= int(round(f * max_epochs)):
+                k = i
+        return self.scales[k]
+
+    def before_train_epoch(self, runner):
+        scale = self.scale_at(runner.epoch, runner.max_epochs)
+        if scale == self._current:
+            return
+        loader = runner.train_dataloader
+        steps = [t for t in _find_pipeline(loader.dataset).transforms
+                 if type(t).__name__ == self.resize_type]
+        if not steps:
+            raise KeyError(f'ProgressiveResizeHook: no {self.resize_type} step in the '
+                           'training pipeline')
+        for t in steps:
+            t.scale = scale
+        if self._current is not None or runner.epoch > 0:
+            if getattr(loader, 'persistent_workers', False) and getattr(
+                    loader, '_iterator', None) is not None:
+                # the workers hold copies of the pipeline: start new ones
+                loader._iterator = None
+        runner.logger.info(f'ProgressiveResizeHook: epoch {runner.epoch + 1}: training '
+                           f'input {scale[0]}x{scale[1]}')
+        self._current = scale

@@ -511,6 +511,8 @@ def _cell_stats(t: dict, sel: np.ndarray, n_unmatched_pred: int,
     out['center_v_median_px'] = _median(np.abs(duv[:, 1])) if n_m else None
     # signed: a bias of v (or of the height) shifts every ground-plane depth one way
     out['center_v_bias_median_px'] = _median(duv[:, 1]) if n_m else None
+    # a bias of u points at the horizontal pixel convention (flips, resizes)
+    out['center_u_bias_median_px'] = _median(duv[:, 0]) if n_m else None
     out['size_bias_median_m'] = dict(zip(('l', 'h', 'w'), (
         _median(dim_err[:, k]) for k in range(3))))
     out['candidates'] = {k: _depth_stats(v[m], t['gt_depth'][m])
@@ -528,8 +530,8 @@ def error_statistics(table: Mapping, classes: Sequence[str],
     of the mean relative error of l, h, w), ``heading_median_deg``,
     ``heading_gt30_frac``, ``heading_mod180_median_deg``, ``heading_mod180_gt30_frac``,
     ``center_median_px`` (image distance), ``center_u_median_px`` /
-    ``center_v_median_px`` (absolute error along u / v), ``center_v_bias_median_px``
-    (median of pred - GT along v), ``size_bias_median_m`` ``{l, h, w}`` (median of
+    ``center_v_median_px`` (absolute error along u / v), ``center_v_bias_median_px`` /
+    ``center_u_bias_median_px`` (median of pred - GT along v / u), ``size_bias_median_m`` ``{l, h, w}`` (median of
     pred - GT) and ``candidates`` ``{name: {n, abs_median_m,
     rel_median_pct, bias_median_m}}``; medians are None without matched objects."""
     out = {}
