@@ -1,6 +1,6 @@
 """Geometric augmentations that keep image, intrinsics, ground plane and labels consistent.
 
-All three transforms store ``cam2img`` as a 4x4 float64 array and record
+All transforms store ``cam2img`` as a 4x4 float64 array and record
 ``ori_cam2img`` (the matrix of the original image) before changing it.
 """
 import hashlib
@@ -108,6 +108,127 @@ class RandomFlipMono3D(RandomFlip3D):
             pts = np.array(input_dict['ground_points'], dtype=np.float32).reshape(-1, 3)
             pts[:, 0] = -pts[:, 0]
             input_dict['ground_points'] = pts
+
+
+# per-instance fields that an instance filter must keep aligned (those present)
+_INSTANCE_KEYS = ('gt_bboxes', 'gt_bboxes_labels', 'gt_bboxes_3d', 'gt_labels_3d',
+                  'centers_2d', 'depths', 'attr_labels', 'gt_ignore_flags')
+
+
+def shift_cam2img(cam2img, dx: float, dy: float) -> np.ndarray:
+    """Projection matrix of the image translated by ``(dx, dy)`` pixels
+    (``u -> u + dx``, ``v -> v + dy``): ``P' = T P`` with ``T = [[1, 0, dx], [0, 1, dy],
+    [0, 0, 1]]``, i.e. rows 0 / 1 gain ``dx`` / ``dy`` times row 2 (cx, cy move, and so
+    do ``P[0, 3]`` / ``P[1, 3]`` when ``P[2, 3] != 0``).  Returns a new (4, 4) float64."""
+    p = np.array(get_cam2img(dict(cam2img=cam2img)), dtype=np.float64, copy=True)
+    p[0] += dx * p[2]
+    p[1] += dy * p[2]
+    return p
+
+
+@TRANSFORMS.register_module()
+class RandomShiftMono3D(BaseTransform):
+    """Translate the image by a random whole number of pixels (a training augmentation).
+
+    Draws ``dx, dy`` uniformly from ``[-max_shift, max_shift]`` (numpy's global
+    generator, seeded per data-loader worker by mmengine) with probability ``prob``
+    and moves the image content by them: ``img'[v + dy, u + dx] = img[v, u]``, pixels
+    shifted in from outside are ``border_value``.  The camera moves with it
+    (:func:`shift_cam2img`: ``cx += dx``, ``cy += dy``), so every 3D quantity
+    (``gt_bboxes_3d``, ``depths``, ``denorm``, ``ground_points``) is unchanged and the
+    projection of each gravity centre with the new ``cam2img`` is the shifted
+    ``centers_2d``.  ``gt_bboxes`` are shifted and clipped to the image; objects whose
+    2D box is left with no area are dropped from every per-instance field (counted in
+    ``num_dropped``).  ``homography_matrix`` is updated; adds ``shift_offset`` (dx, dy).
+    Objects keep their images' sub-cell positions from being the same in every epoch:
+    a stride-s feature grid sees each object at ``s`` alignments per axis.
+
+    Args:
+        max_shift: largest shift in pixels of the network input, an int or (x, y).
+        prob: probability of shifting a sample.
+        border_value: fill value of the uncovered pixels.
+    """
+
+    def __init__(self, max_shift=8, prob: float = 1.0, border_value: float = 0.0) -> None:
+        ms = (max_shift, max_shift) if np.isscalar(max_shift) else tuple(max_shift)
+        if len(ms) != 2 or any(int(m) != m or m < 0 for m in ms):
+            raise ValueError(f'RandomShiftMono3D: max_shift must be a whole number of '
+                             f'pixels >= 0 or a pair of them, got {max_shift!r}')
+        if not 0.0 <= prob <= 1.0:
+            raise ValueError(f'RandomShiftMono3D: prob must be in [0, 1], got {prob}')
+        self.max_shift = (int(ms[0]), int(ms[1]))
+        self.prob = float(prob)
+        self.border_value = border_value
+        self.num_dropped = 0
+
+    def draw(self) -> Tuple[int, int]:
+        if self.prob < 1.0 and np.random.rand() >= self.prob:
+            return 0, 0
+        return (int(np.random.randint(-self.max_shift[0], self.max_shift[0] + 1)),
+                int(np.random.randint(-self.max_shift[1], self.max_shift[1] + 1)))
+
+    def transform(self, results: dict) -> dict:
+        if results.get('img') is None:
+            raise KeyError(f"{field_name(results, 'img')} is missing: RandomShiftMono3D "
+                           'shifts an image')
+        dx, dy = self.draw()
+        return self.shift(results, dx, dy)
+
+    def shift(self, results: dict, dx: int, dy: int) -> dict:
+        """Apply the shift ``(dx, dy)`` (whole pixels) to ``results``."""
+        record_ori_cam2img(results)
+        results['shift_offset'] = (int(dx), int(dy))
+        if dx == 0 and dy == 0:
+            return results
+        img = results['img']
+        h, w = img.shape[:2]
+        out = np.full_like(img, self.border_value)
+        src_u, dst_u = slice(max(0, -dx), min(w, w - dx)), slice(max(0, dx), min(w, w + dx))
+        src_v, dst_v = slice(max(0, -dy), min(h, h - dy)), slice(max(0, dy), min(h, h + dy))
+        if src_u.start < src_u.stop and src_v.start < src_v.stop:
+            out[dst_v, dst_u] = img[src_v, src_u]
+        results['img'] = out
+        set_cam2img(results, shift_cam2img(results['cam2img'], dx, dy))
+        if results.get('centers_2d') is not None and len(results['centers_2d']):
+            c2d = np.asarray(results['centers_2d'])
+            results['centers_2d'] = (c2d + np.array([dx, dy], c2d.dtype)).astype(c2d.dtype)
+        bboxes = results.get('gt_bboxes')
+        if bboxes is not None and len(bboxes):
+            arr = bboxes if isinstance(bboxes, np.ndarray) else to_numpy(bboxes.tensor)
+            moved = arr.astype(np.float64) + np.array([dx, dy, dx, dy], np.float64)
+            moved[:, 0::2] = np.clip(moved[:, 0::2], 0, w)
+            moved[:, 1::2] = np.clip(moved[:, 1::2], 0, h)
+            if isinstance(bboxes, np.ndarray):
+                results['gt_bboxes'] = moved.astype(bboxes.dtype)
+            else:  # mmdet HorizontalBoxes
+                results['gt_bboxes'] = type(bboxes)(torch.as_tensor(
+                    moved, dtype=bboxes.tensor.dtype))
+            keep = (moved[:, 2] > moved[:, 0]) & (moved[:, 3] > moved[:, 1])
+            if not keep.all():
+                self._drop(results, keep)
+        hom = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], np.float32)
+        if results.get('homography_matrix') is None:
+            results['homography_matrix'] = hom
+        else:
+            results['homography_matrix'] = hom @ results['homography_matrix']
+        return results
+
+    def _drop(self, results: dict, keep: np.ndarray) -> None:
+        n = len(keep)
+        for key in _INSTANCE_KEYS:
+            val = results.get(key)
+            if val is None or len(val) != n:
+                continue
+            results[key] = val[torch.as_tensor(keep)] if not isinstance(val, np.ndarray) \
+                else val[keep]
+        self.num_dropped += int((~keep).sum())
+        print_log(f"RandomShiftMono3D: {results.get('img_path', '?')}: dropped "
+                  f'{int((~keep).sum())} objects shifted out of the image (total '
+                  f'{self.num_dropped})', logger='current', level=logging.DEBUG)
+
+    def __repr__(self) -> str:
+        return (f'{self.__class__.__name__}(max_shift={self.max_shift}, prob={self.prob}, '
+                f'border_value={self.border_value})')
 
 
 def rotate_boxes_upright(boxes: np.ndarray, rotation: np.ndarray,
