@@ -211,3 +211,17 @@ def test_benchmark_variants_times_each_variant(tmp_path):
     assert all(len(v['train_step_ms_all']) == 2 and v['train_step_ms'] > 0
                for v in saved['variants'])
     assert saved['matmul_peak_gflops'] > 0 and res['threads'] >= 1
+
+
+def test_benchmark_threads_settings():
+    """tools/benchmark_threads.py: each setting becomes the environment of its worker
+    process; a malformed one is refused with its text."""
+    bt = _load_tool('benchmark_threads')
+    assert bt.parse_setting('2:active:omp') == (2, 'ACTIVE', 'omp')
+    env = bt.setting_env('1:PASSIVE:pool', base={'PATH': '/bin'})
+    assert env == {'PATH': '/bin', 'OMP_NUM_THREADS': '1', 'OMP_WAIT_POLICY': 'PASSIVE',
+                   'MONOGAE_MSDA_OPENMP': '0'}
+    assert bt.setting_env('2:ACTIVE:omp', base={})['MONOGAE_MSDA_OPENMP'] == '1'
+    for bad in ('2:ACTIVE', '0:PASSIVE:pool', 'x:PASSIVE:pool', '2:SPIN:pool', '2:ACTIVE:tbb'):
+        with pytest.raises(ValueError, match=bad):
+            bt.parse_setting(bad)
