@@ -8,7 +8,7 @@ import os.path as osp
 import numpy as np
 import pytest
 
-from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze,
+from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze, candidate_annos,
                                                depth_candidate_names,
                                                format_error_tables,
                                                format_oracle_table,
@@ -277,8 +277,23 @@ def test_oracle_depth_perturbed_predictions(depth_perturbed):
     assert car['candidates']['depth_ground']['abs_median_m'] == pytest.approx(0, abs=1e-4)
     assert car['center_median_px'] == pytest.approx(0, abs=1e-3)
     assert car['heading_median_deg'] == pytest.approx(0, abs=1e-3)
+    # without GT: the ground candidate is the true depth here, the direct one is the
+    # model's own depth (the boxes are moved along their rays, all of them)
+    cand = res['candidate_ap']
+    assert sorted(cand) == ['depth_direct', 'depth_ground']
+    for cls in CLASSES:
+        assert cand['depth_ground'][cls]['AP3D'] == pytest.approx(100.0)
+        assert cand['depth_direct'][cls]['AP3D'] == pytest.approx(rows['none'][cls]['AP3D'])
+    moved = candidate_annos(inp.dts, inp.cam2imgs, 'depth_ground')
+    # the boxes sit at the candidate's depth (K without translation: w = z)
+    np.testing.assert_allclose(moved[0]['location'][:, 2], inp.dts[0]['depth_ground'],
+                               rtol=1e-6)
+    np.testing.assert_allclose(moved[0]['alpha'], inp.dts[0]['alpha'], atol=1e-6)
+    with pytest.raises(KeyError, match='depth_corners'):
+        candidate_annos(inp.dts, inp.cam2imgs, 'depth_corners')
     text = format_oracle_table(res)
     assert 'projected centre' in text and 'AP3D' in text and 'moderate' in text
+    assert 'depth := ground' in text
 
 
 # --------------------------------------------------------------------------- CLI

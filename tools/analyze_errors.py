@@ -18,7 +18,9 @@ score) and prints
   and fraction > 30 deg), projected-centre error (px) and each depth candidate's
   errors (``pred_instances_3d`` fields ``depth_*`` except ``depth_log_var``);
 * the oracle table: AP3D / APBEV |R40 moderate when the matched predictions take the
-  GT's depth, projected centre, size, heading, and all of them.
+  GT's depth, projected centre, size, heading, and all of them; below it, without any
+  GT, the AP when every prediction takes one of its depth candidates as its depth
+  (which candidate the fused depth should follow).
 
 ``--json`` writes the same (layout: :func:`monogae.evaluation.error_analysis.analyze`,
 plus ``config``, ``checkpoint``, ``ann_file``).  The analysis itself is

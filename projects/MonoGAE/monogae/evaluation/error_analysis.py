@@ -48,6 +48,7 @@ __all__ = [
     'DISTANCE_BINS', 'ORACLE_ROWS', 'AnalysisProtocol', 'protocol_from_metric',
     'prediction_record', 'prepare_annos', 'depth_candidate_names', 'match_frame',
     'match_frames', 'error_table', 'error_statistics', 'oracle_annos', 'oracle_ap',
+    'candidate_annos', 'candidate_ap',
     'analyze', 'format_error_tables', 'format_oracle_table', 'bin_label', 'json_safe'
 ]
 
@@ -531,9 +532,10 @@ def error_statistics(table: Mapping, classes: Sequence[str],
     ``heading_gt30_frac``, ``heading_mod180_median_deg``, ``heading_mod180_gt30_frac``,
     ``center_median_px`` (image distance), ``center_u_median_px`` /
     ``center_v_median_px`` (absolute error along u / v), ``center_v_bias_median_px`` /
-    ``center_u_bias_median_px`` (median of pred - GT along v / u), ``size_bias_median_m`` ``{l, h, w}`` (median of
-    pred - GT) and ``candidates`` ``{name: {n, abs_median_m,
-    rel_median_pct, bias_median_m}}``; medians are None without matched objects."""
+    ``center_u_bias_median_px`` (median of pred - GT along v / u),
+    ``size_bias_median_m`` ``{l, h, w}`` (median of pred - GT) and ``candidates``
+    ``{name: {n, abs_median_m, rel_median_pct, bias_median_m}}``; medians are None
+    without matched objects."""
     out = {}
     fp = table['unmatched_pred']
     for cls in classes:
@@ -600,6 +602,20 @@ def oracle_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
     return out
 
 
+def _ap_per_class(gts, dts, classes, protocol) -> Dict[str, dict]:
+    """``{cls: {'AP3D', 'APBEV'}}`` of ``dts`` (percent, at ``protocol.level``, the
+    protocol's first IoU setting; ``evaluate_kitti``, the code of the metric)."""
+    key_ap = 'AP40' if protocol.metric == 'R40' else 'AP11'
+    iou = _first_setting(protocol.iou_thresholds, classes)
+    _, raw = evaluate_kitti(gts, dts, classes, iou, metric=protocol.metric,
+                            difficulties=(protocol.level, ), eval_types=('bev', '3d'),
+                            similar_classes=protocol.similar_classes,
+                            device=protocol.device)
+    return {cls: dict(AP3D=float(raw[key_ap]['3d'][c, 0, 0]),
+                      APBEV=float(raw[key_ap]['bev'][c, 0, 0]))
+            for c, cls in enumerate(classes)}
+
+
 def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
               matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
               classes: Sequence[str], protocol: AnalysisProtocol,
@@ -608,21 +624,60 @@ def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
     """``{row: {cls: {'AP3D': AP, 'APBEV': AP}}}`` (percent, |R40 by default, at
     ``protocol.level``, the protocol's IoU thresholds; ``evaluate_kitti``, the code of
     ``RoadsideKittiMetric``) for each oracle row (:data:`ORACLE_ROWS`)."""
-    key_ap = 'AP40' if protocol.metric == 'R40' else 'AP11'
     iou = _first_setting(protocol.iou_thresholds, classes)
     mo = parse_iou_settings(iou, classes)[0]  # (3, C): bbox, bev, 3d
     out = {}
     for row, fields in rows.items():
         d = oracle_annos(gts, dts, matches, cam2imgs, fields, names) if fields else dts
-        _, raw = evaluate_kitti(gts, d, classes, iou, metric=protocol.metric,
-                                difficulties=(protocol.level, ), eval_types=('bev', '3d'),
-                                similar_classes=protocol.similar_classes,
-                                device=protocol.device)
-        out[row] = {cls: dict(AP3D=float(raw[key_ap]['3d'][c, 0, 0]),
-                              APBEV=float(raw[key_ap]['bev'][c, 0, 0]))
-                    for c, cls in enumerate(classes)}
+        out[row] = _ap_per_class(gts, d, classes, protocol)
     return dict(rows=out, iou_3d={cls: float(mo[2, c]) for c, cls in enumerate(classes)},
                 iou_bev={cls: float(mo[1, c]) for c, cls in enumerate(classes)})
+
+
+def candidate_annos(dts: Sequence[Mapping], cam2imgs: Sequence[Optional[np.ndarray]],
+                    candidate: str, names: Optional[Sequence[str]] = None) -> List[dict]:
+    """Detection annos in which **every** prediction (matched or not) takes its depth
+    candidate ``candidate`` as the depth of its gravity centre: the box moves along
+    its ray (the projected centre, the size and the observation angle ``alpha`` are
+    kept, ``ry`` follows the new ray), as the model would place it with that candidate
+    as its depth.  Predictions without a finite positive candidate keep their box.
+    No ground truth is used: these are the boxes of a model variant, not an oracle."""
+    out = []
+    for i, d in enumerate(dts):
+        d2 = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+        if candidate not in d:
+            raise KeyError(f'{names[i] if names else f"frame {i}"}: the predictions have '
+                           f'no depth candidate {candidate!r}')
+        z = np.asarray(d[candidate], np.float64).reshape(-1)
+        d_loc = np.asarray(d['location'], np.float64).reshape(-1, 3)
+        k = np.nonzero(np.isfinite(z) & (z > 0))[0]
+        if len(k):
+            cam = _need_cam(cam2imgs[i], names[i] if names else f'frame {i}')
+            d_dim = np.asarray(d['dimensions'], np.float64).reshape(-1, 3)
+            d_ry = np.asarray(d['rotation_y'], np.float64).reshape(-1)
+            uv, _ = _project(_gravity(d)[k], cam)
+            gc = _backproject(uv, z[k], cam)
+            alpha = d_ry[k] - np.arctan2(d_loc[k, 0], d_loc[k, 2])
+            loc = d_loc.copy()
+            loc[k] = gc
+            loc[k, 1] += d_dim[k, 1] / 2
+            ry = d_ry.copy()
+            ry[k] = wrap_angle(alpha + np.arctan2(gc[:, 0], gc[:, 2]))
+            d2['location'], d2['rotation_y'] = loc, ry
+            d2['alpha'] = wrap_angle(ry - np.arctan2(loc[:, 0], loc[:, 2]))
+        out.append(d2)
+    return out
+
+
+def candidate_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
+                 cam2imgs: Sequence[Optional[np.ndarray]], classes: Sequence[str],
+                 protocol: AnalysisProtocol, candidates: Sequence[str],
+                 names: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, dict]]:
+    """``{candidate: {cls: {'AP3D', 'APBEV'}}}``: the AP when every prediction takes
+    that depth candidate as its depth (:func:`candidate_annos`): which candidate the
+    fused depth should follow, measured without retraining."""
+    return {c: _ap_per_class(gts, candidate_annos(dts, cam2imgs, c, names), classes,
+                             protocol) for c in candidates}
 
 
 # ---------------------------------------------------------------------------- driver
@@ -637,7 +692,8 @@ def analyze(gts: Sequence[Mapping], dts: Sequence[Mapping],
     ``depth_candidates``, ``errors`` (:func:`error_statistics`) and ``oracle``
     (``metric`` e.g. ``'AP3D_R40_moderate'``, ``level``, ``iou_3d``, ``iou_bev``,
     ``rows`` from :func:`oracle_ap`, ``replaced`` = the fields of each row,
-    ``n_matched`` per class).
+    ``n_matched`` per class) and, with depth candidates, ``candidate_ap``
+    (:func:`candidate_ap`).
     """
     protocol = protocol or AnalysisProtocol()
     classes = list(classes)
@@ -658,6 +714,9 @@ def analyze(gts: Sequence[Mapping], dts: Sequence[Mapping],
                  replaced={k: list(v) for k, v in ORACLE_ROWS.items()},
                  n_matched=_matched_per_class(dts, matches, classes))
         res['oracle'] = o
+        if res['depth_candidates']:
+            res['candidate_ap'] = candidate_ap(gts, dts, cam2imgs, classes, protocol,
+                                               res['depth_candidates'], names)
     return json_safe(res)
 
 
@@ -796,4 +855,12 @@ def format_oracle_table(res: Mapping) -> str:
         lines.append(f'{_ROW_NAMES.get(row, row):<{first}}' +
                      ''.join(_f(per[c]['AP3D'], '.2f', cw) for c in classes) + '  ' +
                      ''.join(_f(per[c]['APBEV'], '.2f', cw) for c in classes))
+    if res.get('candidate_ap'):
+        lines += ['-' * len(head),
+                  'Without GT: every prediction takes one depth candidate as its depth']
+        for name, per in res['candidate_ap'].items():
+            label = 'depth := ' + name[len('depth_'):] if name.startswith('depth_') else name
+            lines.append(f'{label:<{first}}' +
+                         ''.join(_f(per[c]['AP3D'], '.2f', cw) for c in classes) + '  ' +
+                         ''.join(_f(per[c]['APBEV'], '.2f', cw) for c in classes))
     return '\n'.join(lines) + '\n'
