@@ -323,3 +323,26 @@ def test_sigterm_stops_the_running_stage(tmp_path):
             assert 'zombie' in f.read().lower()
     except (ProcessLookupError, FileNotFoundError):
         pass
+
+
+def test_augmentation_experiment_configs():
+    """The progressive-resizing and random-shift variants differ from the small config
+    in their training input only; validation and test pipelines are its own."""
+    from mmengine.config import Config
+
+    def load(*path):
+        return Config.fromfile(osp.join(ROOT, 'configs', *path))
+
+    base = load('monogae_r18_synthetic.py')
+    prog = load('experiments', 'r18_synthetic_progressive.py')
+    hooks = [h for h in prog.custom_hooks if h['type'] == 'ProgressiveResizeHook']
+    assert len(hooks) == 1 and hooks[0]['scales'][-1] == tuple(base.input_size)
+    assert hooks[0]['switch_at'] == [0.0, 0.5]
+    shift = load('experiments', 'r18_synthetic_shift.py')
+    types = [s['type'] for s in shift.train_dataloader.dataset.pipeline]
+    base_types = [s['type'] for s in base.train_dataloader.dataset.pipeline]
+    assert types == base_types[:3] + ['RandomShiftMono3D'] + base_types[3:]
+    for cfg in (prog, shift):
+        for key in ('val_dataloader', 'test_dataloader'):
+            assert cfg[key].dataset.pipeline == base[key].dataset.pipeline
+        assert cfg.model == base.model
