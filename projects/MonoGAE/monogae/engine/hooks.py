@@ -231,11 +231,10 @@ class ProgressiveResizeHook(Hook):
                            'training pipeline')
         for t in steps:
             t.scale = scale
-        if self._current is not None or runner.epoch > 0:
-            if getattr(loader, 'persistent_workers', False) and getattr(
-                    loader, '_iterator', None) is not None:
-                # the workers hold copies of the pipeline: start new ones
-                loader._iterator = None
+        if getattr(loader, 'persistent_workers', False) and \
+                getattr(loader, '_iterator', None) is not None:
+            # the workers hold copies of the pipeline: start new ones
+            loader._iterator = None
         runner.logger.info(f'ProgressiveResizeHook: epoch {runner.epoch + 1}: training '
                            f'input {scale[0]}x{scale[1]}')
         self._current = scale

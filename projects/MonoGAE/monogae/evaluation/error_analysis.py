@@ -552,6 +552,16 @@ def error_statistics(table: Mapping, classes: Sequence[str],
 
 
 # --------------------------------------------------------------------------- oracle
+def _keep_alpha(gc: np.ndarray, dims: np.ndarray, old_loc: np.ndarray,
+                old_ry: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Bottom-centre locations and ``ry`` of boxes whose gravity centres moved to ``gc``
+    (N, 3), keeping each box's observation angle ``alpha`` along its new ray."""
+    alpha = old_ry - np.arctan2(old_loc[:, 0], old_loc[:, 2])
+    loc = gc.copy()
+    loc[:, 1] += dims[:, 1] / 2
+    return loc, wrap_angle(alpha + np.arctan2(gc[:, 0], gc[:, 2]))
+
+
 def oracle_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
                  matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
                  replace: Sequence[str], names: Optional[Sequence[str]] = None) -> List[dict]:
@@ -583,13 +593,10 @@ def oracle_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
         w = g_w if 'depth' in replace else p_w
         gc = _backproject(uv, w, cam)
         dims = g_dim[j] if 'size' in replace else d_dim[k]
+        # without the heading oracle: the predicted observation angle along the new ray
+        loc, ry = _keep_alpha(gc, dims, d_loc[k], d_ry[k])
         if 'heading' in replace:
             ry = g_ry[j]
-        else:  # keep the predicted observation angle along the new ray
-            alpha = d_ry[k] - np.arctan2(d_loc[k, 0], d_loc[k, 2])
-            ry = wrap_angle(alpha + np.arctan2(gc[:, 0], gc[:, 2]))
-        loc = gc.copy()
-        loc[:, 1] += dims[:, 1] / 2
         d2['location'] = d_loc.copy()
         d2['location'][k] = loc
         d2['dimensions'] = d_dim.copy()
@@ -656,13 +663,9 @@ def candidate_annos(dts: Sequence[Mapping], cam2imgs: Sequence[Optional[np.ndarr
             d_dim = np.asarray(d['dimensions'], np.float64).reshape(-1, 3)
             d_ry = np.asarray(d['rotation_y'], np.float64).reshape(-1)
             uv, _ = _project(_gravity(d)[k], cam)
-            gc = _backproject(uv, z[k], cam)
-            alpha = d_ry[k] - np.arctan2(d_loc[k, 0], d_loc[k, 2])
-            loc = d_loc.copy()
-            loc[k] = gc
-            loc[k, 1] += d_dim[k, 1] / 2
-            ry = d_ry.copy()
-            ry[k] = wrap_angle(alpha + np.arctan2(gc[:, 0], gc[:, 2]))
+            loc, ry = d_loc.copy(), d_ry.copy()
+            loc[k], ry[k] = _keep_alpha(_backproject(uv, z[k], cam), d_dim[k], d_loc[k],
+                                        d_ry[k])
             d2['location'], d2['rotation_y'] = loc, ry
             d2['alpha'] = wrap_angle(ry - np.arctan2(loc[:, 0], loc[:, 2]))
         out.append(d2)

@@ -9,7 +9,7 @@ from .boxes import (camera_to_ground_boxes, camera_to_ground_points,
                     camera_to_ground_transform, ground_aligned_corners, ground_box_axes,
                     ground_frame, ground_to_camera_boxes, ground_to_camera_points,
                     ground_yaw_to_ry, ry_to_ground_yaw)
-from .camera import (apply_homography, as_cam2img, camera_center, flip_cam2img,
+from .camera import (apply_homography, as_cam2img, camera_center, flip_cam2img, shift_cam2img,
                      pad_cam2img, pixel_rays, project_points, rotation_homography,
                      scale_cam2img, to_opencv_pixels)
 from .camera_prior import (camera_ground_map, camera_ground_points, camera_key,
@@ -28,7 +28,8 @@ __all__ = [
     'camera_to_ground_boxes', 'camera_to_ground_points', 'camera_to_ground_transform',
     'ground_aligned_corners', 'ground_box_axes', 'ground_frame', 'ground_to_camera_boxes',
     'ground_to_camera_points', 'ground_yaw_to_ry', 'ry_to_ground_yaw',
-    'apply_homography', 'as_cam2img', 'camera_center', 'flip_cam2img', 'pad_cam2img',
+    'apply_homography', 'as_cam2img', 'camera_center', 'flip_cam2img', 'shift_cam2img',
+    'pad_cam2img',
     'pixel_rays', 'project_points', 'rotation_homography', 'scale_cam2img',
     'to_opencv_pixels', 'camera_ground_map', 'camera_ground_points', 'camera_key',
     'load_camera_ground_points', 'save_camera_ground_points', 'ACCEPTED', 'REJECT_CAMERA_BELOW', 'REJECT_COLLINEAR',

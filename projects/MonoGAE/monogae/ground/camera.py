@@ -150,6 +150,17 @@ def flip_cam2img(cam2img, width: float) -> np.ndarray:
     return f @ p @ d
 
 
+def shift_cam2img(cam2img, dx: float, dy: float) -> np.ndarray:
+    """Projection matrix of the image translated by ``(dx, dy)`` pixels
+    (``u -> u + dx``, ``v -> v + dy``): ``P' = T P`` with ``T = [[1, 0, dx], [0, 1, dy],
+    [0, 0, 1]]``, i.e. rows 0 / 1 gain ``dx`` / ``dy`` times row 2 (cx, cy move, and so
+    do ``P[0, 3]`` / ``P[1, 3]`` when ``P[2, 3] != 0``).  Returns a new (4, 4) float64."""
+    p = as_cam2img(cam2img).copy()
+    p[0] += dx * p[2]
+    p[1] += dy * p[2]
+    return p
+
+
 def to_opencv_pixels(h_cont: np.ndarray) -> np.ndarray:
     """Convert a 3x3 homography between continuous pixel coordinates (pixel centre
     at ``i + 0.5``) to OpenCV's integer-centre convention (pixel centre at ``i``),

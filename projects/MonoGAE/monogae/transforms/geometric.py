@@ -17,7 +17,7 @@ from mmdet3d.structures import CameraInstance3DBoxes
 from mmengine.logging import print_log
 
 from ..ground.camera import (apply_homography, camera_center, flip_cam2img, project_points,
-                             rotation_homography, to_opencv_pixels)
+                             rotation_homography, shift_cam2img, to_opencv_pixels)
 from ..ground.plane import level_to_camera_rotation, plane_to_pose, transform_plane
 from .common import field_name, get_cam2img, get_plane, record_ori_cam2img, set_cam2img, to_numpy
 
@@ -113,17 +113,6 @@ class RandomFlipMono3D(RandomFlip3D):
 # per-instance fields that an instance filter must keep aligned (those present)
 _INSTANCE_KEYS = ('gt_bboxes', 'gt_bboxes_labels', 'gt_bboxes_3d', 'gt_labels_3d',
                   'centers_2d', 'depths', 'attr_labels', 'gt_ignore_flags')
-
-
-def shift_cam2img(cam2img, dx: float, dy: float) -> np.ndarray:
-    """Projection matrix of the image translated by ``(dx, dy)`` pixels
-    (``u -> u + dx``, ``v -> v + dy``): ``P' = T P`` with ``T = [[1, 0, dx], [0, 1, dy],
-    [0, 0, 1]]``, i.e. rows 0 / 1 gain ``dx`` / ``dy`` times row 2 (cx, cy move, and so
-    do ``P[0, 3]`` / ``P[1, 3]`` when ``P[2, 3] != 0``).  Returns a new (4, 4) float64."""
-    p = np.array(get_cam2img(dict(cam2img=cam2img)), dtype=np.float64, copy=True)
-    p[0] += dx * p[2]
-    p[1] += dy * p[2]
-    return p
 
 
 @TRANSFORMS.register_module()
