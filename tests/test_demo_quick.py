@@ -346,3 +346,20 @@ def test_augmentation_experiment_configs():
         for key in ('val_dataloader', 'test_dataloader'):
             assert cfg[key].dataset.pipeline == base[key].dataset.pipeline
         assert cfg.model == base.model
+
+
+def test_precise_bn_experiment_config_builds_its_hook():
+    """The precise-BN variant is the small config plus a PreciseBNHook that the registry
+    builds; model and pipelines are the small config's."""
+    from mmdet3d.registry import HOOKS
+    from mmengine.config import Config
+
+    import monogae  # noqa: F401
+    base = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py'))
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
+                                   'r18_synthetic_precise_bn.py'))
+    assert cfg.model == base.model
+    assert cfg.train_dataloader.dataset.pipeline == base.train_dataloader.dataset.pipeline
+    hooks = [HOOKS.build(h) for h in cfg.custom_hooks]
+    assert [type(h).__name__ for h in hooks] == ['PreciseBNHook']
+    assert hooks[0].num_samples == 200 and hooks[0].interval is None

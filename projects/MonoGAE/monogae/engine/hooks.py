@@ -238,3 +238,125 @@ class ProgressiveResizeHook(Hook):
         runner.logger.info(f'ProgressiveResizeHook: epoch {runner.epoch + 1}: training '
                            f'input {scale[0]}x{scale[1]}')
         self._current = scale
+
+
+def _bn_layers(model):
+    return [m for m in model.modules()
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
+
+
+def update_bn_stats(model, batches, num_batches: int) -> int:
+    """Recompute the BatchNorm running statistics of ``model`` (precise BN).
+
+    Runs ``model.test_step`` on up to ``num_batches`` items of ``batches`` (mmengine data
+    batches) without gradients, every BatchNorm layer in training mode with
+    ``momentum=None`` (the running mean / variance become the plain average over those
+    batches instead of an exponential average dominated by the last few dozen steps
+    and by weights that were still changing), every other module in eval mode.  In a
+    distributed run the statistics are then averaged over the processes.
+
+    Returns the number of batches used.  With none (an empty loader), or when the new
+    statistics are not finite (a corrupt frame), the previous statistics are restored
+    and 0 is returned; the caller logs it.  Layers that ``test_step`` does not reach
+    (training-only branches) keep their statistics.
+    """
+    from mmengine.dist import all_reduce, get_world_size
+    bns = _bn_layers(model)
+    if not bns or num_batches <= 0:
+        return 0
+    saved = [(m.momentum, m.running_mean.clone(), m.running_var.clone(),
+              m.num_batches_tracked.clone()) for m in bns]
+    was_training = model.training
+    model.eval()
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+        m.train()
+    n = 0
+    try:
+        with torch.no_grad():
+            for data in batches:
+                if n >= num_batches:
+                    break
+                model.test_step(data)
+                n += 1
+        if get_world_size() > 1:
+            for m in bns:
+                all_reduce(m.running_mean, op='mean')
+                all_reduce(m.running_var, op='mean')
+        finite = all(bool(torch.isfinite(m.running_mean).all() and
+                          torch.isfinite(m.running_var).all()) for m in bns)
+    finally:
+        for m, (mom, *_rest) in zip(bns, saved):
+            m.momentum = mom
+        model.train(was_training)
+    for m, (_mom, mean, var, count) in zip(bns, saved):
+        # all layers when nothing usable was seen; else the layers the test-time
+        # forward does not reach (training-only branches) keep their statistics
+        if n == 0 or not finite or int(m.num_batches_tracked) == 0:
+            m.running_mean.copy_(mean)
+            m.running_var.copy_(var)
+            m.num_batches_tracked.copy_(count)
+    return n if finite else 0
+
+
+@HOOKS.register_module()
+class PreciseBNHook(Hook):
+    """Recompute the BatchNorm statistics over training batches before they are used.
+
+    With small batches (the small config trains with 2 frames per batch) the running
+    statistics are an exponential average (``momentum`` 0.1: about the last 20 steps)
+    of noisy per-batch statistics, taken while the weights were still moving; the
+    network then runs at test time on statistics that none of its training batches
+    had.  After a training epoch this hook replaces them with the average over
+    ``num_samples`` training samples under the current weights (precise BN: Wu &
+    Johnson, "Rethinking 'Batch' in BatchNorm", 2021; :func:`update_bn_stats`).  It
+    runs with a priority above the checkpoint hook, so the checkpoint of the epoch holds
+    the new statistics, and only on the epochs that are validated (``interval=None``:
+    those of the training loop's ``val_interval``) and on the last one.  Training itself
+    is unchanged (it normalises with batch statistics).
+
+    Args:
+        num_samples: training samples (frames) to average over (rounded up to whole
+            batches of the training data loader).
+        interval: run every ``interval`` epochs; ``None``: on the epochs the loop
+            validates.
+    """
+    priority = 'ABOVE_NORMAL'
+
+    def __init__(self, num_samples: int = 200, interval=None):
+        if int(num_samples) <= 0:
+            raise ValueError(f'PreciseBNHook: num_samples must be > 0, got {num_samples}')
+        if interval is not None and int(interval) <= 0:
+            raise ValueError(f'PreciseBNHook: interval must be > 0 or None, got {interval}')
+        self.num_samples = int(num_samples)
+        self.interval = None if interval is None else int(interval)
+
+    def _due(self, runner) -> bool:
+        if self.is_last_train_epoch(runner):
+            return True
+        interval = self.interval
+        if interval is None:
+            loop = runner.train_loop
+            interval = getattr(loop, 'val_interval', None)
+            if not interval or (runner.epoch + 1) < getattr(loop, 'val_begin', 1):
+                return False
+        return self.every_n_epochs(runner, interval)
+
+    def after_train_epoch(self, runner):
+        if not self._due(runner):
+            return
+        from mmengine.model import is_model_wrapper
+        model = runner.model.module if is_model_wrapper(runner.model) else runner.model
+        loader = runner.train_dataloader
+        per_batch = max(1, int(getattr(loader, 'batch_size', None) or 1))
+        num_batches = -(-self.num_samples // per_batch)
+        n = update_bn_stats(model, loader, num_batches)
+        if n == 0:
+            runner.logger.warning(
+                f'PreciseBNHook: epoch {runner.epoch + 1}: BatchNorm statistics kept '
+                '(no training batch, or the new statistics were not finite)')
+        else:
+            runner.logger.info(f'PreciseBNHook: epoch {runner.epoch + 1}: BatchNorm '
+                               f'statistics of {len(_bn_layers(model))} layers averaged '
+                               f'over {n} batches')
