@@ -42,6 +42,30 @@ def test_demo_quick_end_to_end(tmp_path):
     curve = summary['learning_curve']
     assert len(curve) == 1 and curve[0]['epoch'] == 1 and curve[0]['train_seconds'] > 0
     assert osp.isfile(summary['paths']['learning_curve'])
+    _check_precise_bn_tool(wd, summary, env)
+
+
+def _check_precise_bn_tool(wd, summary, env):
+    """tools/precise_bn.py on the quick run's checkpoint: only BatchNorm statistics
+    change, averaged over the training frames it could get (16 frames: 8 batches)."""
+    import torch
+    cfg = str(wd / 'train' / 'monogae_r18_synthetic.py')
+    data = str(wd / 'data') + '/'
+    out = wd / 'precise_bn.pth'
+    proc = subprocess.run(
+        [sys.executable, 'tools/precise_bn.py', cfg, summary['paths']['checkpoint'], str(out),
+         '--cfg-options', f'train_dataloader.dataset.data_root={data}'],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert 'averaged over 8 batches of 2' in proc.stdout
+    old = torch.load(summary['paths']['checkpoint'], map_location='cpu',
+                     weights_only=False)['state_dict']
+    new = torch.load(out, map_location='cpu', weights_only=False)['state_dict']
+    assert old.keys() == new.keys()
+    changed = {k for k in old if not torch.equal(old[k], new[k])}
+    assert changed and all(k.rsplit('.', 1)[-1] in
+                           ('running_mean', 'running_var', 'num_batches_tracked')
+                           for k in changed), sorted(changed)[:5]
 
 
 def _demo_tool():
