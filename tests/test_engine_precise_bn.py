@@ -69,6 +69,17 @@ def test_no_usable_batch_keeps_the_statistics(bad):
     assert not net.training and net.bn.momentum == 0.1
 
 
+def test_a_failing_batch_leaves_the_model_as_it_was():
+    net = _Net().train()
+    net.bn.running_mean.fill_(2.0)
+    bad = torch.zeros(2, 5, 5, 7)  # wrong channel count: the BatchNorm raises
+
+    with pytest.raises(RuntimeError):
+        update_bn_stats(net, _batches(1) + [bad], num_batches=4)
+    assert torch.all(net.bn.running_mean == 2.0) and int(net.bn.num_batches_tracked) == 0
+    assert net.training and net.bn.momentum == 0.1
+
+
 class _Loop:
     def __init__(self, val_interval, val_begin=1):
         self.val_interval, self.val_begin = val_interval, val_begin

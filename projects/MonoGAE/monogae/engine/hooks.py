@@ -272,7 +272,7 @@ def update_bn_stats(model, batches, num_batches: int) -> int:
         m.reset_running_stats()
         m.momentum = None
         m.train()
-    n = 0
+    n, finite = 0, False
     try:
         with torch.no_grad():
             for data in batches:
@@ -287,16 +287,16 @@ def update_bn_stats(model, batches, num_batches: int) -> int:
         finite = all(bool(torch.isfinite(m.running_mean).all() and
                           torch.isfinite(m.running_var).all()) for m in bns)
     finally:
-        for m, (mom, *_rest) in zip(bns, saved):
+        # also when a batch raised: the model leaves as it came, statistics included
+        for m, (mom, mean, var, count) in zip(bns, saved):
             m.momentum = mom
+            # all layers when nothing usable was seen; else the layers the test-time
+            # forward does not reach (training-only branches) keep their statistics
+            if n == 0 or not finite or int(m.num_batches_tracked) == 0:
+                m.running_mean.copy_(mean)
+                m.running_var.copy_(var)
+                m.num_batches_tracked.copy_(count)
         model.train(was_training)
-    for m, (_mom, mean, var, count) in zip(bns, saved):
-        # all layers when nothing usable was seen; else the layers the test-time
-        # forward does not reach (training-only branches) keep their statistics
-        if n == 0 or not finite or int(m.num_batches_tracked) == 0:
-            m.running_mean.copy_(mean)
-            m.running_var.copy_(var)
-            m.num_batches_tracked.copy_(count)
     return n if finite else 0
 
 
