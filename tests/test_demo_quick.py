@@ -130,6 +130,9 @@ def test_schedule_options_scale_each_scheduler_kind_to_the_run():
     ms = [dict(type='MultiStepLR', begin=0, end=60, milestones=[40, 52]), warm]
     assert demo.schedule_options(ms, 6) == ['param_scheduler.0.end=6',
                                             'param_scheduler.0.milestones=[5]']
+    # the main job's 12 epochs decay after the 11th (docs/learning.md, rows D11)
+    assert demo.schedule_options(ms, 12)[1] == 'param_scheduler.0.milestones=[11]'
+    assert demo.schedule_options(ms, 60)[1] == 'param_scheduler.0.milestones=[54]'
     cos = [dict(type='CosineAnnealingLR', begin=0, end=60, T_max=60), warm]
     assert demo.schedule_options(cos, 20) == ['param_scheduler.0.end=20',
                                               'param_scheduler.0.T_max=20']

@@ -208,17 +208,24 @@ def reuse_data(src, variant, seed):
     return raw, data
 
 
+# MultiStepLR's single decay (x0.1), as a fraction of the run: after 11 of the main job's
+# 12 epochs (docs/learning.md, rows D11: Car AP3D 21.82 / 21.38 -> 24.57 / 23.05 for two
+# training seeds against the decay at 80 %, flip TTA 29.90 -> 31.60; at 50 %: 9.05)
+DECAY_AT = 0.9
+
+
 def schedule_options(schedulers, epochs):
     """``--cfg-options`` scaling the config's first (epoch-based) scheduler to a run of
-    ``epochs`` epochs: MultiStepLR decays at 80 % of the run; CosineAnnealingLR and
-    LinearLR span the run.  Further schedulers (the iteration-based warm-up) are kept."""
+    ``epochs`` epochs: MultiStepLR decays once, at ``DECAY_AT`` of the run;
+    CosineAnnealingLR and LinearLR span the run.  Further schedulers (the
+    iteration-based warm-up) are kept."""
     first = schedulers[0] if isinstance(schedulers, (list, tuple)) else schedulers
     key = 'param_scheduler.0' if isinstance(schedulers, (list, tuple)) else \
         'param_scheduler'
     kind = first.get('type', '')
     opts = [f'{key}.end={epochs}']
     if kind == 'MultiStepLR':
-        opts.append(f'{key}.milestones=[{max(1, int(round(0.8 * epochs)))}]')
+        opts.append(f'{key}.milestones=[{max(1, int(round(DECAY_AT * epochs)))}]')
     elif kind == 'CosineAnnealingLR':
         opts.append(f'{key}.T_max={epochs}')
     elif kind != 'LinearLR':
