@@ -52,11 +52,11 @@ def main(argv=None):
         cfg.merge_from_dict(args.cfg_options)
     init_default_scope(cfg.get('default_scope', 'mmdet3d'))
     model = MODELS.build(cfg.model)
-    ckpt = torch.load(args.checkpoint, map_location='cpu', weights_only=False)
+    # read once: load_checkpoint returns the whole checkpoint (meta, optimizer, ...)
+    ckpt = load_checkpoint(model, args.checkpoint, map_location='cpu', strict=True)
     if not isinstance(ckpt, dict) or 'state_dict' not in ckpt:
         raise SystemExit(f'[precise_bn] {args.checkpoint}: not an mmengine checkpoint '
                          "(no 'state_dict')")
-    load_checkpoint(model, args.checkpoint, map_location='cpu', strict=True)
     dl_cfg = copy.deepcopy(cfg.train_dataloader)
     dl_cfg.num_workers = args.workers
     dl_cfg.persistent_workers = args.workers > 0 and dl_cfg.get('persistent_workers', False)
