@@ -203,6 +203,26 @@ def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
         assert cmd[cmd.index('--seed') + 1] == want
 
 
+def test_loader_workers_of_the_training_stage(tmp_path, monkeypatch):
+    """--loader-workers: the training data loader's worker processes (default 0, no
+    persistent workers then); --workers stays the data stages' option; negative is
+    refused."""
+    import pytest
+    demo, src, calls = _intercepted_demo(tmp_path, monkeypatch)
+    base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
+    for extra, want in (([], ('0', 'False')), (['--loader-workers', '2'], ('2', 'True')),
+                        (['--workers', '3'], ('0', 'False'))):
+        calls.clear()
+        with pytest.raises(_Stop):
+            demo.main(base + extra)
+        (name, cmd, _), = calls
+        assert name == 'train'
+        assert f'train_dataloader.num_workers={want[0]}' in cmd
+        assert f'train_dataloader.persistent_workers={want[1]}' in cmd
+    with pytest.raises(SystemExit, match='loader-workers'):
+        demo.main(base + ['--loader-workers', '-1'])
+
+
 def test_procs_split_the_batch_and_launch_torchrun(tmp_path, monkeypatch):
     """--procs N: torchrun with N processes, the config's batch split over them, the
     threads too; --procs 1 runs tools/train.py itself; a batch that does not split

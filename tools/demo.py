@@ -47,7 +47,15 @@ def parse_args(argv=None):
                    help='seed of the training run (default: --seed); the data stay those '
                         'of --seed (a second training run on the same data, for the '
                         'spread of an A/B row)')
-    p.add_argument('--workers', type=int, default=2, help='converter / data-loader workers')
+    p.add_argument('--workers', type=int, default=2,
+                   help='worker processes of the synthetic-data and converter stages')
+    p.add_argument('--loader-workers', type=int, default=0,
+                   help='data-loader worker processes of the training stage. Default 0 '
+                        '(frames prepared in the training process): on a 2-core CPU the '
+                        'worker processes take CPU time from the training step, which '
+                        'costs more than the pipeline itself (about 12 ms a frame; '
+                        'measured with 2 workers: 0.53-0.61 s per step, with none '
+                        '0.39-0.53 s, docs/learning.md)')
     p.add_argument('--config', default=CONFIG)
     p.add_argument('--eval-split', choices=['val', 'train'], default='val',
                    help='train: evaluate on the training frames (overfitting check)')
@@ -214,6 +222,15 @@ def reuse_data(src, variant, seed):
 DECAY_AT = 0.9
 
 
+def loader_options(workers):
+    """``--cfg-options`` of the training data loader's worker processes (persistent
+    workers need at least one)."""
+    if workers < 0:
+        raise SystemExit(f'[demo] --loader-workers {workers}: must be >= 0')
+    return [f'train_dataloader.num_workers={workers}',
+            f'train_dataloader.persistent_workers={workers > 0}']
+
+
 def schedule_options(schedulers, epochs):
     """``--cfg-options`` scaling the config's first (epoch-based) scheduler to a run of
     ``epochs`` epochs: MultiStepLR decays once, at ``DECAY_AT`` of the run;
@@ -329,12 +346,13 @@ def main(argv=None):
     train_seed = args.seed if args.train_seed is None else args.train_seed
     settings = dict(v, eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
                     seed=args.seed, train_seed=train_seed, config=args.config,
+                    loader_workers=args.loader_workers,
                     cfg_options=args.cfg_options)
     from mmengine.config import Config
     cfg = Config.fromfile(args.config)
     opts = data_opts + [f'train_cfg.max_epochs={e}',
                         f'train_cfg.val_interval={v["val_interval"]}',
-                        f'train_dataloader.num_workers={args.workers}',
+                        ] + loader_options(args.loader_workers) + [
                         f'default_hooks.checkpoint.interval={e}',
                         # the last checkpoint is tested below (metrics + pictures): not
                         # validated a first time inside training
