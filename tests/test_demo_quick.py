@@ -204,14 +204,14 @@ def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
 
 
 def test_loader_workers_of_the_training_stage(tmp_path, monkeypatch):
-    """--loader-workers: the training data loader's worker processes (default 0, no
-    persistent workers then); --workers stays the data stages' option; negative is
+    """--loader-workers: the training data loader's worker processes (default 2; no
+    persistent workers with 0); --workers stays the data stages' option; negative is
     refused."""
     import pytest
     demo, src, calls = _intercepted_demo(tmp_path, monkeypatch)
     base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
-    for extra, want in (([], ('0', 'False')), (['--loader-workers', '2'], ('2', 'True')),
-                        (['--workers', '3'], ('0', 'False'))):
+    for extra, want in (([], ('2', 'True')), (['--loader-workers', '0'], ('0', 'False')),
+                        (['--workers', '3'], ('2', 'True'))):
         calls.clear()
         with pytest.raises(_Stop):
             demo.main(base + extra)

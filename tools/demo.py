@@ -49,13 +49,13 @@ def parse_args(argv=None):
                         'spread of an A/B row)')
     p.add_argument('--workers', type=int, default=2,
                    help='worker processes of the synthetic-data and converter stages')
-    p.add_argument('--loader-workers', type=int, default=0,
-                   help='data-loader worker processes of the training stage. Default 0 '
-                        '(frames prepared in the training process): on a 2-core CPU the '
-                        'worker processes take CPU time from the training step, which '
-                        'costs more than the pipeline itself (about 12 ms a frame; '
-                        'measured with 2 workers: 0.53-0.61 s per step, with none '
-                        '0.39-0.53 s, docs/learning.md)')
+    p.add_argument('--loader-workers', type=int, default=2,
+                   help='data-loader worker processes of the training stage (0: frames '
+                        'prepared in the training process). The augmentation is seeded '
+                        'per frame, so the count does not change the run. Short '
+                        'interleaved runs stepped faster without workers (0.51 against '
+                        '0.58 s), a whole main job did not (1190 against 1106 s on a '
+                        'drifting host): the default stays 2 (docs/learning.md)')
     p.add_argument('--config', default=CONFIG)
     p.add_argument('--eval-split', choices=['val', 'train'], default='val',
                    help='train: evaluate on the training frames (overfitting check)')
