@@ -87,6 +87,10 @@ def _worker(rank, world, port, args, out):
     if rank == 0:
         with open(out, 'w') as f:
             json.dump(dict(step_s=float(t)), f)
+    # every rank past its last collective before the group goes: a rank that tears
+    # gloo down while the other still talks to it aborts ("terminate called without an
+    # active exception", seen once in CI)
+    dist.barrier()
     dist.destroy_process_group()
 
 
