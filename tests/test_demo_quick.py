@@ -204,21 +204,23 @@ def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
 
 
 def test_loader_workers_of_the_training_stage(tmp_path, monkeypatch):
-    """--loader-workers: the training data loader's worker processes (default 2; no
-    persistent workers with 0); --workers stays the data stages' option; negative is
-    refused."""
+    """--loader-workers: the training data loader's worker processes (default 2; with 0
+    no persistent workers, otherwise the config's setting is left alone); --workers
+    stays the data stages' option; negative is refused."""
     import pytest
     demo, src, calls = _intercepted_demo(tmp_path, monkeypatch)
     base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
-    for extra, want in (([], ('2', 'True')), (['--loader-workers', '0'], ('0', 'False')),
-                        (['--workers', '3'], ('2', 'True'))):
+    for extra, want in (([], ('2', None)), (['--loader-workers', '0'], ('0', 'False')),
+                        (['--workers', '3'], ('2', None))):
         calls.clear()
         with pytest.raises(_Stop):
             demo.main(base + extra)
         (name, cmd, _), = calls
         assert name == 'train'
         assert f'train_dataloader.num_workers={want[0]}' in cmd
-        assert f'train_dataloader.persistent_workers={want[1]}' in cmd
+        persistent = [o for o in cmd if o.startswith('train_dataloader.persistent_workers=')]
+        assert persistent == ([] if want[1] is None else
+                              [f'train_dataloader.persistent_workers={want[1]}'])
     with pytest.raises(SystemExit, match='loader-workers'):
         demo.main(base + ['--loader-workers', '-1'])
 

@@ -223,12 +223,14 @@ DECAY_AT = 0.9
 
 
 def loader_options(workers):
-    """``--cfg-options`` of the training data loader's worker processes (persistent
-    workers need at least one)."""
+    """``--cfg-options`` of the training data loader's worker processes; without
+    workers also no persistent workers (which need one), else the config's setting."""
     if workers < 0:
         raise SystemExit(f'[demo] --loader-workers {workers}: must be >= 0')
-    return [f'train_dataloader.num_workers={workers}',
-            f'train_dataloader.persistent_workers={workers > 0}']
+    opts = [f'train_dataloader.num_workers={workers}']
+    if workers == 0:
+        opts.append('train_dataloader.persistent_workers=False')
+    return opts
 
 
 def schedule_options(schedulers, epochs):

@@ -21,7 +21,8 @@ sys.path.insert(0, osp.join(osp.dirname(osp.abspath(__file__)), '..', 'projects'
 import torch  # noqa: E402
 from mmengine.config import Config, DictAction  # noqa: E402
 from mmengine.registry import init_default_scope  # noqa: E402
-from mmengine.runner import Runner, load_checkpoint  # noqa: E402
+from mmengine.runner import Runner  # noqa: E402
+from mmengine.runner.checkpoint import _load_checkpoint, _load_checkpoint_to_model  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -52,11 +53,13 @@ def main(argv=None):
         cfg.merge_from_dict(args.cfg_options)
     init_default_scope(cfg.get('default_scope', 'mmdet3d'))
     model = MODELS.build(cfg.model)
-    # read once: load_checkpoint returns the whole checkpoint (meta, optimizer, ...)
-    ckpt = load_checkpoint(model, args.checkpoint, map_location='cpu', strict=True)
+    # read once and checked before the weights are loaded (mmengine's load_checkpoint
+    # is these two steps)
+    ckpt = _load_checkpoint(args.checkpoint, map_location='cpu')
     if not isinstance(ckpt, dict) or 'state_dict' not in ckpt:
         raise SystemExit(f'[precise_bn] {args.checkpoint}: not an mmengine checkpoint '
                          "(no 'state_dict')")
+    _load_checkpoint_to_model(model, ckpt, strict=True)
     dl_cfg = copy.deepcopy(cfg.train_dataloader)
     dl_cfg.num_workers = args.workers
     dl_cfg.persistent_workers = args.workers > 0 and dl_cfg.get('persistent_workers', False)
