@@ -343,17 +343,22 @@ def test_tta_stage_is_skipped_without_tta_or_flip():
 
 
 def test_sigterm_stops_the_running_stage(tmp_path):
-    """``kill`` of the main job ends its running stage too (no orphaned training)."""
+    """``kill`` of the main job ends its running stage too (no orphaned training); the
+    stage gets SIGTERM first (the training stage then saves its last iteration)."""
     import signal
     import time
     pid_file = tmp_path / 'child.pid'
+    term_file = tmp_path / 'child.term'
     script = (
         'import importlib.util, sys\n'
         f'spec = importlib.util.spec_from_file_location("d", {osp.join(ROOT, "tools", "demo.py")!r})\n'
         'd = importlib.util.module_from_spec(spec); spec.loader.exec_module(d)\n'
         'd.stop_stages_on_sigterm()\n'
-        'child = ("import os, time; open(%r, \'w\').write(str(os.getpid())); '
-        f'time.sleep(120)" % {str(pid_file)!r})\n'
+        'child = ("import os, signal, sys, time\\n'
+        'def h(s, f):\\n    open(%r, \'w\').write(\'term\'); sys.exit(3)\\n'
+        'signal.signal(signal.SIGTERM, h)\\n'
+        'open(%r, \'w\').write(str(os.getpid())); '
+        f'time.sleep(120)" % ({str(term_file)!r}, {str(pid_file)!r}))\n'
         'd.Stages(1).run("sleep", [sys.executable, "-c", child])\n')
     proc = subprocess.Popen([sys.executable, '-c', script], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -365,6 +370,7 @@ def test_sigterm_stops_the_running_stage(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode != 0 and 'stopped by signal' in err
+    assert term_file.read_text() == 'term'  # SIGTERM reached the stage
     time.sleep(0.5)
     try:  # the child is gone (or a zombie about to be reaped)
         os.kill(child, 0)

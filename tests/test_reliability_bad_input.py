@@ -312,3 +312,42 @@ def test_nan_loss_stops_the_real_model_before_a_checkpoint(data, tmp_path):
     state = torch.load(str(tmp_path / 'w' / 'iter_1.pth'))
     assert all(torch.isfinite(v).all() for v in state['state_dict'].values()
                if v.is_floating_point())
+
+
+# ------------------------------------------- an error mid-run leaves a checkpoint
+class _DeleteImages(Hook):
+    """Deletes every training image after iteration ``at`` (a data disk gone)."""
+
+    def __init__(self, at, images):
+        self.at, self.images = at, images
+
+    def after_train_iter(self, runner, batch_idx, data_batch=None, outputs=None):
+        if runner.iter + 1 == self.at:
+            for name in os.listdir(self.images):
+                os.remove(osp.join(self.images, name))
+
+
+def test_a_data_error_mid_run_leaves_a_resumable_checkpoint(data, tmp_path):
+    """Frames vanish after iteration 2 of a run without periodic checkpoints: the error
+    names the missing file, and iter_2.pth (weights, optimizer, iteration) is there for
+    ``--resume``."""
+    from mmengine.runner import Runner
+    from monogae.engine import find_resumable_checkpoint, reliable_train_cfg
+    root, images = data
+    work = tmp_path / 'w'
+    cfg = tiny_train_config(root, str(work), max_epochs=1, input_size=(128, 64),
+                            extra={'default_hooks.checkpoint.interval': 100,
+                                   'default_hooks.checkpoint.by_epoch': False})
+    reliable_train_cfg(cfg)
+    runner = Runner.from_cfg(cfg)
+    runner.register_hook(_DeleteImages(2, images))
+    with pytest.raises(RuntimeError, match='No such file') as e:
+        runner.train()
+    assert images in str(e.value)
+    assert sorted(f for f in os.listdir(work) if f.endswith('.pth')) == ['iter_2.pth']
+    assert find_resumable_checkpoint(str(work)) == str(work / 'iter_2.pth')
+    ckpt = torch.load(str(work / 'iter_2.pth'), weights_only=False)
+    assert ckpt['meta']['iter'] == 2 and ckpt['meta']['epoch'] == 0
+    assert 'optimizer' in ckpt and 'param_schedulers' in ckpt
+    for k, v in runner.model.state_dict().items():
+        assert torch.equal(ckpt['state_dict'][k], v.cpu()), k

@@ -139,18 +139,38 @@ class _Record(Hook):
 
 
 class _Crash(Hook):
+    """Raises in iteration ``at_iter``: after its step (``after_train_iter``, after
+    every other hook) or before it (``before_train_iter``, like a data error).
+    ``poison``: first set a weight to NaN."""
     priority = 'LOWEST'
 
-    def __init__(self, at_iter):
+    def __init__(self, at_iter, before_step=False, poison=False):
         self.at_iter = at_iter
+        self.before_step = before_step
+        self.poison = poison
 
-    def after_train_iter(self, runner, batch_idx, data_batch=None, outputs=None):
+    def _crash(self, runner):
         if runner.iter + 1 == self.at_iter:
+            if self.poison:
+                with torch.no_grad():
+                    runner.model.fc1.weight[0, 0] = float('nan')
             raise RuntimeError('simulated crash')
 
+    def before_train_iter(self, runner, batch_idx, data_batch=None):
+        if self.before_step:
+            self._crash(runner)
 
-def _toy_runner(work_dir, loop='ReliableEpochBasedTrainLoop', resume=False, workers=0):
+    def after_train_iter(self, runner, batch_idx, data_batch=None, outputs=None):
+        if not self.before_step:
+            self._crash(runner)
+
+
+def _toy_runner(work_dir, loop='ReliableEpochBasedTrainLoop', resume=False, workers=0,
+                save_on_error=None):
     torch.manual_seed(0)
+    train_cfg = dict(type=loop, max_epochs=3)
+    if save_on_error is not None:
+        train_cfg['save_on_error'] = save_on_error
     return Runner(
         model=_DropoutModel(), work_dir=str(work_dir),
         train_dataloader=dict(dataset=_NoisyData(), batch_size=2, num_workers=workers,
@@ -161,7 +181,7 @@ def _toy_runner(work_dir, loop='ReliableEpochBasedTrainLoop', resume=False, work
         param_scheduler=[dict(type='LinearLR', start_factor=0.2, by_epoch=False, begin=0,
                               end=3),
                          dict(type='MultiStepLR', milestones=[1], by_epoch=True, gamma=0.1)],
-        train_cfg=dict(type=loop, max_epochs=3),
+        train_cfg=train_cfg,
         default_hooks=dict(checkpoint=dict(type='CheckpointHook', interval=3,
                                            by_epoch=False),
                            logger=dict(type='LoggerHook', interval=1)),
@@ -182,23 +202,14 @@ def _train(runner, *hooks):
     return rec.losses
 
 
-@pytest.mark.parametrize('workers', [0, 2])
-def test_mid_epoch_resume_gives_the_uninterrupted_run(tmp_path, workers):
-    ref_runner = _toy_runner(tmp_path / 'ref', workers=workers)
-    ref = _train(ref_runner)
-    assert sorted(ref) == list(range(1, 13))  # 3 epochs x 4 iterations
-
-    crashed = _train(_toy_runner(tmp_path / 'run', workers=workers), _Crash(at_iter=8))
-    assert max(crashed) == 8  # iter_6.pth is the last checkpoint: 2 batches into epoch 2
-    assert (tmp_path / 'run' / 'last_checkpoint').read_text().endswith('iter_6.pth')
-
-    r2 = _toy_runner(tmp_path / 'run', resume=True, workers=workers)
-    resumed = _train(r2)
-    assert sorted(resumed) == list(range(7, 13))  # continues at iteration 7, ends at 12
+def _check_resumed_run(ref_runner, ref, crashed, r2, resumed, first):
+    """The crashed run up to ``first - 1`` and the resumed run from ``first`` on
+    reproduce the uninterrupted run ``ref``: losses, weights, optimizer, LR."""
+    assert sorted(resumed) == list(range(first, 13))  # continues at ``first``, ends at 12
     assert r2.iter == 12 and r2.epoch == 3
-    for it in range(1, 7):
+    for it in range(1, first):
         assert crashed[it] == ref[it]
-    for it in range(7, 13):  # same loss curve: data order, augmentation, dropout, LR
+    for it in range(first, 13):  # same loss curve: data order, augmentation, dropout, LR
         assert resumed[it] == pytest.approx(ref[it], rel=1e-6, abs=1e-7), it
     assert r2.optim_wrapper.get_lr()['lr'][0] == pytest.approx(
         ref_runner.optim_wrapper.get_lr()['lr'][0])
@@ -210,6 +221,81 @@ def test_mid_epoch_resume_gives_the_uninterrupted_run(tmp_path, workers):
     for k in opt_a:
         assert torch.allclose(opt_a[k]['exp_avg'], opt_b[k]['exp_avg'], atol=1e-6)
         assert opt_a[k]['step'] == opt_b[k]['step']
+
+
+@pytest.mark.parametrize('workers', [0, 2])
+def test_mid_epoch_resume_gives_the_uninterrupted_run(tmp_path, workers):
+    """Resume from the last periodic checkpoint (no checkpoint on the error)."""
+    ref_runner = _toy_runner(tmp_path / 'ref', workers=workers)
+    ref = _train(ref_runner)
+    assert sorted(ref) == list(range(1, 13))  # 3 epochs x 4 iterations
+
+    crashed = _train(_toy_runner(tmp_path / 'run', workers=workers, save_on_error=False),
+                     _Crash(at_iter=8))
+    assert max(crashed) == 8  # iter_6.pth is the last checkpoint: 2 batches into epoch 2
+    assert (tmp_path / 'run' / 'last_checkpoint').read_text().endswith('iter_6.pth')
+    assert not (tmp_path / 'run' / 'iter_8.pth').exists()
+
+    r2 = _toy_runner(tmp_path / 'run', resume=True, workers=workers)
+    _check_resumed_run(ref_runner, ref, crashed, r2, _train(r2), first=7)
+
+
+@pytest.mark.parametrize('before_step,first', [(False, 9), (True, 8)])
+def test_an_error_leaves_a_checkpoint_of_the_last_step(tmp_path, before_step, first):
+    """An exception in iteration 8 writes ``iter_<N>.pth`` of the last finished step
+    (8 when it is raised after the step, 7 before it, e.g. by the data loader), points
+    ``last_checkpoint`` at it, is re-raised, and ``--resume`` goes on exactly."""
+    ref_runner = _toy_runner(tmp_path / 'ref')
+    ref = _train(ref_runner)
+    crashed = _train(_toy_runner(tmp_path / 'run'), _Crash(8, before_step=before_step))
+    saved = tmp_path / 'run' / f'iter_{first - 1}.pth'
+    assert saved.is_file()
+    assert (tmp_path / 'run' / 'last_checkpoint').read_text() == str(saved)
+    assert find_resumable_checkpoint(str(tmp_path / 'run')) == str(saved)
+    meta = torch.load(str(saved), weights_only=False)['meta']
+    assert meta['iter'] == first - 1 and meta['epoch'] == 1
+    r2 = _toy_runner(tmp_path / 'run', resume=True)
+    _check_resumed_run(ref_runner, ref, crashed, r2, _train(r2), first=first)
+
+
+class _RequestStop(Hook):
+    priority = 'HIGHEST'  # before the other hooks of the iteration, like a signal
+
+    def after_train_iter(self, runner, batch_idx, data_batch=None, outputs=None):
+        if runner.iter + 1 == 5:
+            from monogae.engine import request_stop
+            request_stop('stop requested')
+
+
+def test_a_stop_request_ends_the_iteration_then_saves_it(tmp_path):
+    """:func:`request_stop` (what the SIGTERM handler of tools/train.py calls) in
+    iteration 5: its later hooks run, then SystemExit; iter_5.pth resumes exactly."""
+    ref_runner = _toy_runner(tmp_path / 'ref')
+    ref = _train(ref_runner)
+    rec = _Record()
+    runner = _toy_runner(tmp_path / 'run')
+    runner.register_hook(rec)
+    runner.register_hook(_RequestStop())
+    with pytest.raises(SystemExit, match='stop requested'):
+        runner.train()
+    assert max(rec.losses) == 5  # the iteration's own later hooks ran
+    assert (tmp_path / 'run' / 'last_checkpoint').read_text().endswith('iter_5.pth')
+    r2 = _toy_runner(tmp_path / 'run', resume=True)
+    _check_resumed_run(ref_runner, ref, rec.losses, r2, _train(r2), first=6)
+
+
+def test_no_checkpoint_of_non_finite_weights_on_an_error(tmp_path):
+    _train(_toy_runner(tmp_path / 'run'), _Crash(8, poison=True))
+    ckpts = sorted(p.name for p in (tmp_path / 'run').iterdir() if p.suffix == '.pth')
+    assert ckpts == ['iter_3.pth', 'iter_6.pth']
+    assert (tmp_path / 'run' / 'last_checkpoint').read_text().endswith('iter_6.pth')
+
+
+def test_no_second_checkpoint_when_the_periodic_one_exists(tmp_path):
+    """A crash after the checkpoint hook of iteration 6 wrote iter_6.pth: kept as is."""
+    _train(_toy_runner(tmp_path / 'run'), _Crash(6))
+    ckpts = sorted(p.name for p in (tmp_path / 'run').iterdir() if p.suffix == '.pth')
+    assert ckpts == ['iter_3.pth', 'iter_6.pth']
 
 
 def test_plain_mmengine_loop_retrains_the_interrupted_epoch(tmp_path):
@@ -353,6 +439,37 @@ def test_sigkill_mid_epoch_and_resume_real_model(tmp_path, tiny_data):
     assert final['meta']['iter'] == 8 and final['meta']['epoch'] == 1
     for k, v in ref_final['state_dict'].items():
         assert torch.allclose(v.float(), final['state_dict'][k].float(), atol=1e-4), k
+
+
+@pytest.mark.slow
+def test_sigterm_saves_the_last_iteration_and_resumes_real_model(tmp_path, tiny_data):
+    """SIGTERM to tools/train.py after iteration 5 (periodic checkpoints at 3 and 6):
+    it stops after that iteration with iter_5.pth, and --resume finishes the run with
+    the uninterrupted run's losses."""
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    ref_dir, run_dir = tmp_path / 'ref', tmp_path / 'run'
+    p = subprocess.run(_train_cmd(tiny_data, ref_dir), env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    term = [dict(type='SelfKillHook', at_iter=5, sig='SIGTERM')]
+    p = subprocess.run(_train_cmd(tiny_data, run_dir, hooks=term), env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 1, p.stderr[-3000:]
+    assert 'stopped by SIGTERM' in p.stdout + p.stderr
+    assert sorted(f for f in os.listdir(run_dir) if f.endswith('.pth')) == \
+        ['iter_3.pth', 'iter_5.pth']
+    p = subprocess.run(_train_cmd(tiny_data, run_dir, '--resume'), env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert 'resumed epoch: 1, iter: 5' in p.stdout + p.stderr
+    ref = next(iter(_scalars(ref_dir).values()))
+    runs = list(_scalars(run_dir).values())
+    assert [sorted(r) for r in runs] == [[1, 2, 3, 4, 5], [6, 7, 8]]
+    for run in runs:
+        for step, rec in run.items():
+            for key in ('loss', 'loss_depth', 'loss_cls', 'loss_ground', 'lr'):
+                assert rec[key] == pytest.approx(ref[step][key], rel=1e-4, abs=1e-5), \
+                    (step, key)
 
 
 class _CountMetric(BaseMetric):

@@ -271,6 +271,10 @@ def train_command(py, procs, args_after_script, threads=None):
     return cmd, env
 
 
+# seconds a stage has to end after the main job is stopped, before it is killed
+STAGE_GRACE_S = 120
+
+
 class Stages:
     """Runs the stages, shows progress, records wall times."""
 
@@ -284,7 +288,20 @@ class Stages:
         print(f'\n===== [{self.n}/{self.total}] {name} =====', flush=True)
         print('$ ' + ' '.join(cmd), flush=True)
         t0 = time.time()
-        proc = subprocess.run(cmd, cwd=ROOT, env=env)
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env)
+        try:
+            proc.wait()
+        except BaseException:
+            # stopped (SIGTERM, Ctrl-C): the stage gets SIGTERM and STAGE_GRACE_S to end
+            # (training: the running iteration and its checkpoint, tools/train.py), then
+            # SIGKILL
+            proc.terminate()
+            try:
+                proc.wait(timeout=STAGE_GRACE_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            raise
         self.times[name] = round(time.time() - t0, 1)
         if proc.returncode != 0:
             raise SystemExit(f'[demo] stage "{name}" failed with exit code {proc.returncode}; '
@@ -442,8 +459,9 @@ def main(argv=None):
 
 def stop_stages_on_sigterm():
     """Make SIGTERM (``kill``, a job scheduler) end the running stage too: the signal
-    becomes a ``SystemExit``, on which ``subprocess.run`` kills its child (without
-    this the training stage would run on, orphaned)."""
+    becomes a ``SystemExit``, on which :meth:`Stages.run` passes SIGTERM on to the
+    stage (the training stage then writes the checkpoint of its last iteration) and
+    kills it after ``STAGE_GRACE_S`` (without this the stage would run on, orphaned)."""
     import signal
 
     def handler(signum, frame):

@@ -106,6 +106,10 @@ def build_config(args):
 
 def main(argv=None):
     args = parse_args(argv)
+    # SIGTERM (``kill``, a job scheduler's time limit): training stops after the running
+    # iteration and writes its checkpoint (ReliableEpochBasedTrainLoop(save_on_error))
+    from monogae.engine import stop_on_signals
+    stop_on_signals()
     cfg = build_config(args)
     if 'runner_type' not in cfg:
         runner = Runner.from_cfg(cfg)

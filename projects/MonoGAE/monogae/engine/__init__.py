@@ -6,7 +6,7 @@ from .atomic_io import atomic_local_backend_writes, atomic_write_bytes
 from .hooks import (DistLossMeanHook, NonFiniteLossHook, PreciseBNHook, ProgressiveResizeHook,
                     RNGStateHook, get_rng_state, set_rng_state, update_bn_stats)
 from .loops import (EpochSampler, ReliableDataset, ReliableEpochBasedTrainLoop, SeededIndex,
-                    sample_seed, seeded_rng)
+                    request_stop, sample_seed, seeded_rng, stop_on_signals)
 from .memory import MemoryMonitorHook, process_memory_kib
 from .sync_bn import CPUSyncBatchNorm, CPUSyncBNDistributedDataParallel, convert_cpu_sync_bn
 from .runtime import (check_checkpoint, find_resumable_checkpoint, load_run_config,
@@ -18,7 +18,7 @@ __all__ = [
     'RNGStateHook', 'DistLossMeanHook', 'get_rng_state',
     'set_rng_state', 'atomic_local_backend_writes', 'atomic_write_bytes',
     'ReliableEpochBasedTrainLoop', 'ReliableDataset', 'EpochSampler', 'SeededIndex',
-    'sample_seed', 'seeded_rng', 'reliable_train_cfg', 'check_checkpoint',
+    'sample_seed', 'seeded_rng', 'request_stop', 'stop_on_signals', 'reliable_train_cfg', 'check_checkpoint',
     'find_resumable_checkpoint', 'load_run_config', 'remove_stale_temp_files', 'MemoryMonitorHook',
     'process_memory_kib', 'CPUSyncBatchNorm', 'CPUSyncBNDistributedDataParallel',
     'convert_cpu_sync_bn'

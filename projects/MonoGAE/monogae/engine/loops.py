@@ -24,6 +24,20 @@ remaining frames differently from an uninterrupted one, and so do runs with anot
   (which names the file) and replaced by the next good frame; more than
   ``max_bad_frames`` failures (per process, over the whole run) stop training with an
   error naming the last one.  The default ``0`` raises at the first bad frame.
+* **A checkpoint when training stops on an error** (``save_on_error``, default on):
+  an exception (a missing image, an out-of-memory error, ``KeyboardInterrupt``,
+  ``SystemExit`` from a SIGTERM handler) leaves ``iter_<N>.pth`` in the work dir with
+  the weights, optimizer, schedulers and RNG state after the last finished step ``N``
+  (and points ``last_checkpoint`` at it), so ``tools/train.py --resume`` goes on from
+  there instead of from the last periodic checkpoint; the exception is re-raised.
+  Nothing is written for a ``FloatingPointError`` (:class:`NonFiniteLossHook`: weights
+  updated from a non-finite loss), for non-finite weights, before the first step, or
+  when the periodic checkpoint of that iteration exists already.  An exception raised
+  by a hook *after* a step's update (before the later hooks of that iteration ran)
+  saves that step's weights with the iteration-based schedulers one step behind; a
+  signal therefore does not stop the loop where it lands: :func:`stop_on_signals`
+  (``tools/train.py``: SIGTERM) asks it to stop at the end of the running iteration,
+  after all its hooks (a second signal stops at once).
 * Creating the epoch's data-loader iterator does not consume the global torch RNG
   (torch draws the workers' base seed from it), so together with
   :class:`~monogae.engine.hooks.RNGStateHook` a resumed model sees the same random
@@ -37,6 +51,7 @@ forwards every other attribute (``metainfo``, ``get_data_info``, ...) to the dat
 import contextlib
 import gc
 import multiprocessing
+import os.path as osp
 import random
 from typing import Dict, List, Optional, Tuple, Union
 
@@ -48,7 +63,34 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset
 from mmdet3d.registry import LOOPS
 
 __all__ = ['ReliableEpochBasedTrainLoop', 'ReliableDataset', 'SeededIndex', 'sample_seed',
-           'seeded_rng', 'EpochSampler']
+           'seeded_rng', 'EpochSampler', 'request_stop', 'stop_on_signals']
+
+_STOP = {'reason': None}  # set by request_stop(): the loop stops after its iteration
+
+
+def request_stop(reason: Optional[str]) -> None:
+    """Ask a running :class:`ReliableEpochBasedTrainLoop` to stop at the end of its
+    current iteration (raising ``SystemExit(reason)`` there, which writes the checkpoint
+    of that iteration with ``save_on_error``); ``None`` withdraws the request."""
+    _STOP['reason'] = reason
+
+
+def stop_on_signals(signals=None) -> None:
+    """Install handlers (default: SIGTERM) that stop training at the end of the
+    running iteration (:func:`request_stop`); a second signal raises ``SystemExit`` at
+    once (e.g. while a validation runs)."""
+    import signal as _signal
+    signals = (_signal.SIGTERM,) if signals is None else tuple(signals)
+
+    def handler(signum, frame):
+        name = _signal.Signals(signum).name
+        if _STOP['reason'] is not None:
+            raise SystemExit(f'stopped by a second {name}')
+        request_stop(f'stopped by {name}')
+        print_log(f'{name}: training stops after the running iteration (its checkpoint '
+                  'is written); send it again to stop at once', logger='current', level=30)
+    for sig in signals:
+        _signal.signal(sig, handler)
 
 
 def sample_seed(seed: int, epoch: int, index: int) -> int:
@@ -231,10 +273,12 @@ class ReliableEpochBasedTrainLoop(EpochBasedTrainLoop):
                  val_begin: int = 1, val_interval: int = 1,
                  dynamic_intervals: Optional[List[Tuple[int, int]]] = None,
                  seed_per_sample: bool = True, max_bad_frames: int = 0,
-                 val_at_end: bool = True) -> None:
+                 val_at_end: bool = True, save_on_error: bool = True) -> None:
         super().__init__(runner, dataloader, max_epochs, val_begin=val_begin,
                          val_interval=val_interval, dynamic_intervals=dynamic_intervals)
         self.val_at_end = bool(val_at_end)
+        self.save_on_error = bool(save_on_error)
+        self._stepped = False  # the running iteration's optimizer step is done
         self.seed_per_sample = seed_per_sample
         self.max_bad_frames = int(max_bad_frames)
         self.dataloader = _rebuild_dataloader(
@@ -249,18 +293,85 @@ class ReliableEpochBasedTrainLoop(EpochBasedTrainLoop):
 
     def run(self) -> torch.nn.Module:
         """Train (mmengine's loop; after the last epoch a validation only with
-        ``val_at_end``)."""
+        ``val_at_end``; a checkpoint of the last finished step if an exception stops
+        it, with ``save_on_error``)."""
         self.runner.call_hook('before_train')
-        while self._epoch < self._max_epochs and not self.stop_training:
-            self.run_epoch()
-            self._decide_current_val_interval()
-            last = self._epoch == self._max_epochs
-            due = self._epoch % self.val_interval == 0 or last
-            if (self.runner.val_loop is not None and self._epoch >= self.val_begin
-                    and due and (self.val_at_end or not last)):
-                self.runner.val_loop.run()
+        try:
+            while self._epoch < self._max_epochs and not self.stop_training:
+                self.run_epoch()
+                self._decide_current_val_interval()
+                last = self._epoch == self._max_epochs
+                due = self._epoch % self.val_interval == 0 or last
+                if (self.runner.val_loop is not None and self._epoch >= self.val_begin
+                        and due and (self.val_at_end or not last)):
+                    self.runner.val_loop.run()
+        except BaseException as err:
+            if self.save_on_error:
+                self._save_after_error(err)
+            raise
         self.runner.call_hook('after_train')
         return self.runner.model
+
+    def run_iter(self, idx, data_batch) -> None:
+        """mmengine's iteration; records when its optimizer step has been taken (an
+        exception in a hook after it leaves the weights of iteration ``iter + 1``)."""
+        self.runner.call_hook('before_train_iter', batch_idx=idx, data_batch=data_batch)
+        self._stepped = False
+        outputs = self.runner.model.train_step(data_batch,
+                                               optim_wrapper=self.runner.optim_wrapper)
+        self._stepped = True
+        self.runner.call_hook('after_train_iter', batch_idx=idx, data_batch=data_batch,
+                              outputs=outputs)
+        self._iter += 1
+        self._stepped = False
+        if _STOP['reason'] is not None:
+            reason, _STOP['reason'] = _STOP['reason'], None
+            raise SystemExit(reason)
+
+    def _save_after_error(self, err: BaseException) -> Optional[str]:
+        """Write ``iter_<N>.pth`` of the last finished step ``N`` after ``err`` stopped
+        training (see the module doc for when nothing is written); returns its path.
+        A failure to write is logged and does not hide ``err``."""
+        from mmengine.dist import is_main_process
+        runner = self.runner
+        done = self._iter + int(self._stepped)
+        what = f'{type(err).__name__}: {err}' if str(err) else type(err).__name__
+        if isinstance(err, FloatingPointError) or done == 0 or not is_main_process():
+            return None
+        n = len(self.dataloader)
+        names = [f'iter_{done}.pth'] + ([f'epoch_{done // n}.pth'] if n and done % n == 0
+                                        else [])
+        if any(osp.isfile(osp.join(runner.work_dir, nm)) for nm in names):
+            print_log(f'training stopped at iteration {done} ({what}); its checkpoint '
+                      f'exists already', logger='current', level=40)
+            return None
+        model = runner.model.module if hasattr(runner.model, 'module') else runner.model
+        bad = [k for k, v in model.state_dict().items()
+               if torch.is_tensor(v) and v.is_floating_point() and
+               not bool(torch.isfinite(v).all())]
+        if bad:
+            print_log(f'training stopped at iteration {done} ({what}); no checkpoint '
+                      f'written: non-finite weights ({", ".join(bad[:3])}'
+                      f'{", ..." if len(bad) > 3 else ""})', logger='current', level=40)
+            return None
+        path = osp.join(runner.work_dir, names[0])
+        try:
+            runner.save_checkpoint(runner.work_dir, names[0], save_optimizer=True,
+                                   save_param_scheduler=True,
+                                   meta=dict(epoch=self._epoch, iter=done))
+            from .atomic_io import atomic_write_bytes
+            atomic_write_bytes(osp.join(runner.work_dir, 'last_checkpoint'),
+                               path.encode('utf-8'))
+        except Exception as save_err:  # noqa: BLE001 - reported, the original is raised
+            print_log(f'training stopped at iteration {done} ({what}); writing its '
+                      f'checkpoint {path} failed too: {type(save_err).__name__}: '
+                      f'{save_err}', logger='current', level=40)
+            return None
+        print_log(f'training stopped at iteration {done} ({what}); the weights after that '
+                  f'step are saved in {path}: `tools/train.py CONFIG --work-dir '
+                  f'{runner.work_dir} --resume` goes on from there', logger='current',
+                  level=40)
+        return path
 
     def _skip_plan(self) -> int:
         """Batches of the current epoch already trained (resumed mid-epoch), else 0."""

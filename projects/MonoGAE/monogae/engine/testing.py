@@ -105,18 +105,21 @@ class SelfKillHook(Hook):
     Args:
         at_iter (int): kill right after this (1-based) training iteration finished,
             i.e. before any later hook (checkpoint, logger) of that iteration runs.
+        sig (str): the signal of ``at_iter`` (default ``'SIGKILL'``; e.g. ``'SIGTERM'``).
         in_save_at_iter (int): kill while the checkpoint of this iteration is being
             written: after the bytes went to the temporary file, before it is renamed.
     """
     priority = 'HIGHEST'
 
-    def __init__(self, at_iter: Optional[int] = None, in_save_at_iter: Optional[int] = None):
+    def __init__(self, at_iter: Optional[int] = None, in_save_at_iter: Optional[int] = None,
+                 sig: str = 'SIGKILL'):
         self.at_iter = at_iter
         self.in_save_at_iter = in_save_at_iter
+        self.sig = getattr(signal, sig)
 
     def after_train_iter(self, runner, batch_idx, data_batch=None, outputs=None):
         if self.at_iter is not None and runner.iter + 1 == self.at_iter:
-            os.kill(os.getpid(), signal.SIGKILL)
+            os.kill(os.getpid(), self.sig)
 
     def before_save_checkpoint(self, runner, checkpoint):
         if self.in_save_at_iter is not None and \
