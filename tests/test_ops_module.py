@@ -64,6 +64,38 @@ def test_fast_module_equals_mmcv_module(ref_dim, batch_first):
         assert float((p_fast.grad - p_ref.grad).abs().max()) <= 1e-5 * scale, name
 
 
+@pytest.mark.parametrize('ref_dim', [2, 4])
+@pytest.mark.parametrize('batch_first', [False, True])
+def test_projection_after_sampling_equals_mmcv_module(ref_dim, batch_first):
+    """``project_after_sampling=True``: mmcv's result and gradients (bias through the
+    border corners, padded keys), the same parameters."""
+    torch.manual_seed(0)
+    mm = MultiScaleDeformableAttention(**CFG, batch_first=batch_first)
+    _randomise(mm)
+    fast = FastMultiScaleDeformableAttention(**CFG, batch_first=batch_first,
+                                             project_after_sampling=True)
+    fast.load_state_dict(mm.state_dict())
+    kw = _inputs(ref_dim=ref_dim, batch_first=batch_first)
+    # references beyond the map: corners fall outside, the bias must shrink with them
+    kw['reference_points'] = kw['reference_points'] * 1.6 - 0.3
+    ins_ref = {k: kw[k].clone().requires_grad_() for k in ('query', 'value')}
+    ins_fast = {k: kw[k].clone().requires_grad_() for k in ('query', 'value')}
+    out_ref = _mmcv_reference(mm, **{**kw, **ins_ref})
+    out_fast = fast(**{**kw, **ins_fast})
+    assert torch.allclose(out_fast, out_ref, atol=1e-5)
+    g = torch.randn_like(out_ref)
+    out_ref.backward(g)
+    out_fast.backward(g)
+    for k in ins_ref:
+        assert torch.allclose(ins_fast[k].grad, ins_ref[k].grad, atol=1e-4, rtol=1e-5), k
+    for (name, p_ref), (_, p_fast) in zip(mm.named_parameters(), fast.named_parameters()):
+        scale = max(1.0, float(p_ref.grad.abs().max()))
+        assert float((p_fast.grad - p_ref.grad).abs().max()) <= 1e-5 * scale, name
+    with pytest.raises(ValueError, match='value_proj_ratio=1'):
+        FastMultiScaleDeformableAttention(**CFG, value_proj_ratio=0.5,
+                                          project_after_sampling=True)
+
+
 def test_state_dict_interchange_both_ways():
     fast = FastMultiScaleDeformableAttention(**CFG)
     _randomise(fast, seed=3)
@@ -175,3 +207,7 @@ def test_small_model_same_outputs_with_mmcv_fallback():
             assert float((fast[k] - v).abs().max()) <= 1e-5 * scale, k
             compared += 1
     assert compared >= 3
+    # the decoder's cross-attention projects after its sampling in the small config
+    layer = model.decoder.layers[0].cross_attn
+    assert isinstance(layer, FastMultiScaleDeformableAttention) and \
+        layer.project_after_sampling

@@ -102,10 +102,17 @@ def _fast_forward(self: MultiScaleDeformableAttention,
         raise ValueError(f'spatial_shapes: sum of H*W = {expected} does not match the '
                          f'number of values {num_value}')
 
-    value = self.value_proj(value)
+    after = getattr(self, 'project_after_sampling', False)
+    if after:  # sample the keys themselves (and a ones channel for the bias), see below
+        value = torch.cat([value, value.new_ones(bs, num_value, 1)], -1)
+    else:
+        value = self.value_proj(value)
     if key_padding_mask is not None:
         value = value.masked_fill(key_padding_mask[..., None], 0.0)
-    value = value.view(bs, num_value, self.num_heads, -1)
+    if after:  # one shared 'head' of C + 1 channels, each head's points its own query
+        value = value.view(bs, num_value, 1, -1)
+    else:
+        value = value.view(bs, num_value, self.num_heads, -1)
     sampling_offsets = self.sampling_offsets(query).view(
         bs, num_query, self.num_heads, self.num_levels, self.num_points, 2)
     attention_weights = self.attention_weights(query).view(
@@ -117,13 +124,39 @@ def _fast_forward(self: MultiScaleDeformableAttention,
     if level_start_index is None:
         sizes = spatial_shapes[:, 0] * spatial_shapes[:, 1]
         level_start_index = torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])
+    if after:
+        sampling_locations = sampling_locations.reshape(
+            bs, num_query * self.num_heads, 1, self.num_levels, self.num_points, 2)
+        attention_weights = attention_weights.reshape(
+            bs, num_query * self.num_heads, 1, self.num_levels, self.num_points)
     output = multi_scale_deformable_attn_fast(value, spatial_shapes, level_start_index,
                                               sampling_locations, attention_weights,
                                               self.im2col_step)
+    if after:
+        output = _project_sampled(self.value_proj, output, self.num_heads)
     output = self.output_proj(output)
     if not self.batch_first:
         output = output.permute(1, 0, 2)
     return self.dropout(output) + identity
+
+
+def _project_sampled(value_proj: torch.nn.Linear, sampled: Tensor, num_heads: int) -> Tensor:
+    """Each head's slice of ``value_proj`` applied to what that head sampled.
+
+    ``sampled`` ``(bs, nq * heads, C + 1)`` (or ``(bs, nq, heads * (C + 1))``): per head, the attention-weighted
+    bilinear samples of the keys ``(C)`` and of a ones channel (the total weight of the
+    in-bounds sampling corners, which scales the bias exactly as sampling projected
+    values does).  Returns ``(bs, nq, C_out)``, ``C_out = value_proj.out_features``.
+    """
+    c_in = value_proj.in_features
+    bs = sampled.shape[0]
+    y = sampled.reshape(bs, -1, num_heads, c_in + 1)
+    nq = y.shape[1]
+    w = value_proj.weight.view(num_heads, -1, c_in)  # (heads, C_out / heads, C)
+    out = torch.einsum('bqhc,hdc->bqhd', y[..., :c_in], w)
+    if value_proj.bias is not None:
+        out = out + y[..., c_in:] * value_proj.bias.view(num_heads, -1)
+    return out.reshape(bs, nq, -1)
 
 
 @MODELS.register_module()
@@ -134,7 +167,25 @@ class FastMultiScaleDeformableAttention(MultiScaleDeformableAttention):
     mmcv's (``embed_dims=256, num_heads=8, num_levels=4, num_points=4,
     im2col_step=64, dropout=0.1, batch_first=False, norm_cfg=None, init_cfg=None,
     value_proj_ratio=1.0``); see :func:`_fast_forward` for the forward contract.
+
+    ``project_after_sampling=True`` (new; default False) gives the same result with the
+    linear ``value_proj`` moved behind the sampling: each head samples the keys
+    themselves and projects its ``num_levels * num_points``-point mean once, instead
+    of every key being projected first (bilinear sampling and the attention weights are
+    linear; a ones channel carries the bias through the border corners).  It saves the
+    projection of all keys where the queries are few and the keys many (a decoder's
+    cross-attention: 50 queries over the 5115 keys of five levels at 320x192) and
+    costs more where every key is a query (an encoder); the sampling moves
+    ``heads x`` more channels.  Needs ``value_proj_ratio=1``.
     """
+
+    def __init__(self, *args, project_after_sampling: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.project_after_sampling = bool(project_after_sampling)
+        if self.project_after_sampling and \
+                self.value_proj.out_features != self.value_proj.in_features:
+            raise ValueError('FastMultiScaleDeformableAttention(project_after_sampling=True) '
+                             'needs value_proj_ratio=1')
 
     forward = _fast_forward
 
