@@ -44,7 +44,8 @@ model = dict(
             self_attn_cfg=dict(embed_dims=embed_dims, num_heads=4, dropout=0.0),
             # the same attention with value_proj moved behind the sampling (exact; its
             # 50 queries sample 2000 points of 5115 keys, which then need no
-            # projection: x0.3 the module's forward + backward time on one thread)
+            # projection: one decoder cross-attention 24 -> 9 ms forward + backward on
+            # one thread, a training step -3.6 % at two threads, docs/learning.md)
             cross_attn_cfg=dict(msda, type='FastMultiScaleDeformableAttention',
                                 project_after_sampling=True),
             ffn_cfg=dict(embed_dims=embed_dims, feedforward_channels=256, ffn_drop=0.0))),
