@@ -18,7 +18,8 @@ __all__ = [
     'RNGStateHook', 'DistLossMeanHook', 'get_rng_state',
     'set_rng_state', 'atomic_local_backend_writes', 'atomic_write_bytes',
     'ReliableEpochBasedTrainLoop', 'ReliableDataset', 'EpochSampler', 'SeededIndex',
-    'sample_seed', 'seeded_rng', 'request_stop', 'stop_on_signals', 'reliable_train_cfg', 'check_checkpoint',
+    'sample_seed', 'seeded_rng', 'request_stop', 'stop_on_signals', 'reliable_train_cfg',
+    'check_checkpoint',
     'find_resumable_checkpoint', 'load_run_config', 'remove_stale_temp_files', 'MemoryMonitorHook',
     'process_memory_kib', 'CPUSyncBatchNorm', 'CPUSyncBNDistributedDataParallel',
     'convert_cpu_sync_bn'
