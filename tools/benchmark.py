@@ -16,7 +16,9 @@ geometrically consistent frames (``monogae.models.testing.make_fake_batch``):
   The timed model is a copy rewritten by ``model.optimize_for_inference()`` (conv-BN
   fusion, channels-last backbone; ``--no-optimize`` skips it), and
   ``optimized_max_abs_diff`` is the largest difference of its raw outputs from the
-  original's;
+  original's (queries paired by their projected centre: on random weights the top-k
+  query selection has near-ties; ``optimized_reselected_queries`` counts those
+  selected at another cell, left out);
 * ``latency_ms_before`` (CPU): the same runs with the model as built and mmcv's
   PyTorch fallback for every deformable attention ("before"), with
   ``stages_ms_before`` and ``speedup_vs_before``;
@@ -262,17 +264,48 @@ def encoder_msda_cfg(cfg):
 
 # ------------------------------------------------------------------------- measures
 def raw_output_diff(ref_model, model, data):
-    """Max abs difference of the raw network outputs ('tensor' mode) of two models."""
+    """``(max_abs_diff, reselected)``: how far the raw network outputs ('tensor' mode)
+    of ``model`` are from ``ref_model``'s.
+
+    Per-query outputs (``(L, B, Q, ...)`` tensors beside ``center``) are compared query
+    by query after pairing each reference query with the other model's query of the
+    nearest projected centre in the same layer and image: on random weights the dense
+    scores behind the top-k query selection have near-ties that a rewrite may break
+    in another order (the same cells, another order), or at the boundary (another
+    cell).  ``reselected`` counts the queries without a partner within 1e-3 of the
+    normalised centre (the boundary case), which are left out of the difference; when
+    it is not 0 the other queries differ too, through the decoder's self-attention.
+    Every other output is compared as is.
+    """
     ref_model.eval()
     model.eval()
     with torch.inference_mode():
         a = ref_model(**ref_model.data_preprocessor(data, False), mode='tensor')
         b = model(**model.data_preprocessor(data, False), mode='tensor')
-    diff = 0.0
+    ca, cb = a.get('center'), b.get('center')
+    paired = torch.is_tensor(ca) and torch.is_tensor(cb) and ca.shape == cb.shape \
+        and ca.dim() == 4
+    perm = keep = None
+    if paired:
+        dist = torch.cdist(ca.float().flatten(0, 1), cb.float().flatten(0, 1))  # (LB, Q, Q)
+        near, perm = dist.min(-1)
+        keep = near < 1e-3
+    diff, reselected = 0.0, int((~keep).sum()) if paired else 0
     for k, v in a.items():
-        if torch.is_tensor(v) and torch.is_tensor(b.get(k)):
-            diff = max(diff, (v.float() - b[k].float()).abs().max().item())
-    return diff
+        w = b.get(k)
+        if not (torch.is_tensor(v) and torch.is_tensor(w)) or v.shape != w.shape:
+            continue
+        v, w = v.float(), w.float()
+        if paired and v.dim() >= 3 and v.shape[:3] == ca.shape[:3]:
+            v, w = v.flatten(0, 1), w.flatten(0, 1)
+            idx = perm.reshape(perm.shape + (1, ) * (w.dim() - 2)).expand_as(w)
+            d = (v - w.gather(1, idx)).abs()
+            d = d.reshape(d.shape[:2] + (-1, ))[keep]
+        else:
+            d = (v - w).abs()
+        if d.numel():
+            diff = max(diff, d.max().item())
+    return diff, reselected
 
 
 def time_inference(model, data, device, warmup, repeats, autocast=None, stages=True):
@@ -477,9 +510,13 @@ def run(args):
     infer_model = model
     if not args.no_optimize and hasattr(model, 'optimize_for_inference'):
         infer_model = copy.deepcopy(model).optimize_for_inference()
-        res['optimized_max_abs_diff'] = raw_output_diff(model, infer_model, data)
+        res['optimized_max_abs_diff'], res['optimized_reselected_queries'] = \
+            raw_output_diff(model, infer_model, data)
         log('optimize_for_inference: max abs difference of the raw outputs '
-            f"{res['optimized_max_abs_diff']:.2e}")
+            f"{res['optimized_max_abs_diff']:.2e} (queries paired by their centre; "
+            f"{res['optimized_reselected_queries']} selected at other cells: top-k "
+            'near-ties of random weights, which move the others through the '
+            "decoder's self-attention)")
     res['optimized'] = infer_model is not model
     totals, stages = time_inference(infer_model, data, device, max(1, args.warmup),
                                     args.repeats)
