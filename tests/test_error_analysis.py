@@ -7,6 +7,7 @@ import os.path as osp
 
 import numpy as np
 import pytest
+import torch
 
 from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze, candidate_annos,
                                                depth_candidate_names,
@@ -14,7 +15,8 @@ from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze, candid
                                                format_oracle_table,
                                                heading_errors_deg, match_frame,
                                                oracle_annos, prediction_record,
-                                               prepare_annos, protocol_from_metric)
+                                               prepare_annos, protocol_from_metric,
+                                               ranking_annos)
 from monogae.evaluation.info_io import project_boxes_2d
 from monogae.evaluation.metrics import RoadsideKittiMetric
 from test_eval_info_io import (CLASSES, K, IMG, gt_as_predictions,
@@ -296,6 +298,52 @@ def test_oracle_depth_perturbed_predictions(depth_perturbed):
     assert 'depth := ground' in text
 
 
+def test_ranking_oracle_and_true_positives(tmp_path):
+    """The predictions of half the frames exact but scored low, of the others 15 % too
+    far (3D IoU < 0.5) and scored high: the oracle ranking puts the exact ones first
+    (R40 AP = the recall of the exact half, about 50), the model's ranking scores less;
+    the count of true positives is the exact half; the boxes are not touched."""
+    frames = make_frames(45, CLASSES)
+    path = write_info(tmp_path / 'info.pkl', frames, CLASSES)
+    samples = gt_as_predictions(frames, CLASSES)
+    for i, s in enumerate(samples):  # the even frames' predictions too far
+        p = s['pred_instances_3d']
+        b = p['bboxes_3d'].tensor
+        far = torch.full((len(b), ), i % 2 == 0)
+        gc = b[:, :3].clone()
+        gc[:, 1] -= b[:, 4] / 2
+        gc[far] *= 1.15
+        gc[:, 1] += b[:, 4] / 2
+        b[:, :3] = gc
+        p['scores_3d'] = torch.where(far, 0.9, 0.3) + 0.001 * torch.rand(len(b))
+        s['pred_instances']['scores'] = p['scores_3d'].clone()
+    records = [prediction_record(s) for s in samples]
+    protocol = AnalysisProtocol()
+    inp = prepare_annos(records, path, protocol)
+    res = analyze(inp.gts, inp.dts, inp.cam2imgs, inp.classes, protocol, inp.names)
+    rows, tp = res['oracle']['rows'], res['oracle']['true_positives']
+    assert res['oracle']['replaced']['ranking'] == ['score']
+    for cls in CLASSES:
+        n = res['oracle']['n_matched'][cls]
+        exact = sum(1 for r in records[1::2] for lab in r['labels_3d']
+                    if CLASSES[lab] == cls)
+        assert tp[cls]['matched'] == n and tp[cls]['iou_ok'] == exact
+        assert rows['ranking'][cls]['AP3D'] > rows['none'][cls]['AP3D'] + 10
+        assert rows['ranking'][cls]['AP3D'] == pytest.approx(
+            100.0 * tp[cls]['iou_ok'] / n, abs=5.0)
+    ranked = ranking_annos(inp.gts, inp.dts, [np.asarray(m) for m in
+                                              match_frames_of(inp)])
+    np.testing.assert_array_equal(ranked[0]['location'], inp.dts[0]['location'])
+    assert ranked[0]['score'].min() > 1.0  # every prediction matched here
+    text = format_oracle_table(res)
+    assert 'ranking by 3D IoU' in text and 'above the threshold' in text
+
+
+def match_frames_of(inp):
+    from monogae.evaluation.error_analysis import match_frames
+    return match_frames(inp.gts, inp.dts, inp.classes, 0.5)
+
+
 # --------------------------------------------------------------------------- CLI
 def _load_tool():
     spec = importlib.util.spec_from_file_location(
@@ -343,7 +391,7 @@ def test_cli_end_to_end(tiny_run, capsys):
         assert res['errors'][cls]['all']['n_gt'] == sum(
             res['errors'][cls][b]['n_gt'] for b in res['bin_labels'][:-1])
     assert set(res['oracle']['rows']) == {'none', 'depth', 'center', 'size', 'heading',
-                                          'all'}
+                                          'all', 'ranking'}
     n_pred = sum(res['errors'][c]['all']['n_unmatched_pred'] +
                  res['errors'][c]['all']['n_matched'] for c in CLASSES)
     assert n_pred > 0  # the random model's predictions arrived

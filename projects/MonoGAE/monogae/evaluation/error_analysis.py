@@ -29,6 +29,12 @@ model; ``tools/analyze_errors.py`` runs a checkpoint and calls :func:`analyze`.
    ``alpha`` (``ry`` follows the new ray); the heading oracle sets ``ry`` to the
    ground truth's.  A new height keeps the gravity centre (the bottom centre moves).
    2D boxes are never replaced.  With every field replaced the box is the GT box.
+   Two more figures of the same boxes (:func:`ranking_annos`, :func:`true_positives`):
+   the AP when the matched predictions are **ranked** by their 3D IoU with their GT
+   (above every unmatched prediction; boxes unchanged: what a perfect confidence
+   would give), and how many matched predictions reach the class's 3D IoU threshold.
+   Two models with the same count of such boxes can differ by several AP points in
+   their ranking alone.
 """
 from __future__ import annotations
 
@@ -42,13 +48,13 @@ from .evaluate import apply_protocol, evaluate_kitti, parse_iou_settings
 from .info_io import load_info_frames, predictions_to_annos, wrap_angle
 from .kitti_ap import (KITTI_DIFFICULTIES, OVERALL_DIFFICULTY, DifficultyLevel,
                        clean_data)
-from .overlaps import image_box_overlap
+from .overlaps import d3_box_overlap, image_box_overlap
 
 __all__ = [
     'DISTANCE_BINS', 'ORACLE_ROWS', 'AnalysisProtocol', 'protocol_from_metric',
     'prediction_record', 'prepare_annos', 'depth_candidate_names', 'match_frame',
     'match_frames', 'error_table', 'error_statistics', 'oracle_annos', 'oracle_ap',
-    'candidate_annos', 'candidate_ap',
+    'candidate_annos', 'candidate_ap', 'ranking_annos', 'true_positives',
     'analyze', 'format_error_tables', 'format_oracle_table', 'bin_label', 'json_safe'
 ]
 
@@ -623,22 +629,87 @@ def _ap_per_class(gts, dts, classes, protocol) -> Dict[str, dict]:
             for c, cls in enumerate(classes)}
 
 
+def _boxes_3d(annos: Mapping) -> np.ndarray:
+    """(N, 7) ``[x, y, z, l, h, w, ry]`` of KITTI-style annos (the AP code's layout)."""
+    return np.concatenate([np.asarray(annos['location'], np.float64).reshape(-1, 3),
+                           np.asarray(annos['dimensions'], np.float64).reshape(-1, 3),
+                           np.asarray(annos['rotation_y'], np.float64).reshape(-1, 1)], 1)
+
+
+def _matched_iou_3d(g: Mapping, d: Mapping, m: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``(k, iou)``: indices of the matched predictions of one frame and the 3D IoU of
+    each with its matched GT."""
+    m = np.asarray(m, dtype=np.int64).reshape(-1)
+    k = np.nonzero(m >= 0)[0]
+    if not len(k):
+        return k, np.zeros(0)
+    iou = d3_box_overlap(_boxes_3d(d)[k], _boxes_3d(g)[m[k]])
+    return k, np.diag(iou).astype(np.float64)
+
+
+def ranking_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
+                  matches: Sequence[np.ndarray]) -> List[dict]:
+    """Detection annos with an oracle ranking: each matched prediction's score becomes
+    ``offset + its 3D IoU with the matched GT`` (``offset`` above every score of the
+    frames), the unmatched ones keep theirs; boxes unchanged."""
+    top = max([float(np.max(d['score'])) for d in dts if len(d['score'])] + [0.0])
+    offset = max(1.0, top) + 1.0
+    out = []
+    for g, d, m in zip(gts, dts, matches):
+        d2 = dict(d)
+        score = np.asarray(d['score'], np.float64).reshape(-1).copy()
+        k, iou = _matched_iou_3d(g, d, m)
+        score[k] = offset + iou
+        d2['score'] = score
+        out.append(d2)
+    return out
+
+
+def true_positives(gts: Sequence[Mapping], dts: Sequence[Mapping],
+                   matches: Sequence[np.ndarray], classes: Sequence[str],
+                   iou_3d: Mapping[str, float]) -> Dict[str, dict]:
+    """``{cls: {'matched', 'iou_ok', 'fraction'}}``: matched predictions of each class
+    and those whose 3D IoU with their GT reaches ``iou_3d[cls]`` (every GT of the
+    class, as the statistics)."""
+    out = {c: dict(matched=0, iou_ok=0) for c in classes}
+    for g, d, m in zip(gts, dts, matches):
+        k, iou = _matched_iou_3d(g, d, m)
+        if not len(k):
+            continue
+        names = np.char.lower(np.asarray(d['name'], dtype=str).reshape(-1))[k]
+        for c in classes:
+            sel = names == c.lower()
+            out[c]['matched'] += int(sel.sum())
+            out[c]['iou_ok'] += int((iou[sel] >= iou_3d[c] - 1e-9).sum())
+    for v in out.values():
+        v['fraction'] = v['iou_ok'] / v['matched'] if v['matched'] else None
+    return out
+
+
 def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
               matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
               classes: Sequence[str], protocol: AnalysisProtocol,
               rows: Mapping[str, Sequence[str]] = ORACLE_ROWS,
-              names: Optional[Sequence[str]] = None) -> dict:
+              names: Optional[Sequence[str]] = None, ranking: bool = True) -> dict:
     """``{row: {cls: {'AP3D': AP, 'APBEV': AP}}}`` (percent, |R40 by default, at
     ``protocol.level``, the protocol's IoU thresholds; ``evaluate_kitti``, the code of
-    ``RoadsideKittiMetric``) for each oracle row (:data:`ORACLE_ROWS`)."""
+    ``RoadsideKittiMetric``) for each oracle row (:data:`ORACLE_ROWS`); with
+    ``ranking`` also the row ``'ranking'`` (:func:`ranking_annos`) and
+    ``true_positives`` (:func:`true_positives`)."""
     iou = _first_setting(protocol.iou_thresholds, classes)
     mo = parse_iou_settings(iou, classes)[0]  # (3, C): bbox, bev, 3d
     out = {}
     for row, fields in rows.items():
         d = oracle_annos(gts, dts, matches, cam2imgs, fields, names) if fields else dts
         out[row] = _ap_per_class(gts, d, classes, protocol)
-    return dict(rows=out, iou_3d={cls: float(mo[2, c]) for c, cls in enumerate(classes)},
-                iou_bev={cls: float(mo[1, c]) for c, cls in enumerate(classes)})
+    iou_3d = {cls: float(mo[2, c]) for c, cls in enumerate(classes)}
+    res = dict(rows=out, iou_3d=iou_3d,
+               iou_bev={cls: float(mo[1, c]) for c, cls in enumerate(classes)})
+    if ranking:
+        out['ranking'] = _ap_per_class(gts, ranking_annos(gts, dts, matches), classes,
+                                       protocol)
+        res['true_positives'] = true_positives(gts, dts, matches, classes, iou_3d)
+    return res
 
 
 def candidate_annos(dts: Sequence[Mapping], cam2imgs: Sequence[Optional[np.ndarray]],
@@ -714,7 +785,8 @@ def analyze(gts: Sequence[Mapping], dts: Sequence[Mapping],
         o = oracle_ap(gts, dts, matches, cam2imgs, classes, protocol, names=names)
         o.update(metric=f'AP3D_{protocol.metric}_{protocol.level.name}',
                  level=protocol.level.name,
-                 replaced={k: list(v) for k, v in ORACLE_ROWS.items()},
+                 replaced=dict({k: list(v) for k, v in ORACLE_ROWS.items()},
+                               ranking=['score']),
                  n_matched=_matched_per_class(dts, matches, classes))
         res['oracle'] = o
         if res['depth_candidates']:
@@ -835,7 +907,8 @@ def format_error_tables(res: Mapping) -> str:
 
 
 _ROW_NAMES = {'none': 'none (model)', 'depth': 'depth', 'center': 'projected centre',
-              'size': '3D size', 'heading': 'heading', 'all': 'all'}
+              'size': '3D size', 'heading': 'heading', 'all': 'all',
+              'ranking': 'ranking by 3D IoU'}
 
 
 def format_oracle_table(res: Mapping) -> str:
@@ -858,6 +931,14 @@ def format_oracle_table(res: Mapping) -> str:
         lines.append(f'{_ROW_NAMES.get(row, row):<{first}}' +
                      ''.join(_f(per[c]['AP3D'], '.2f', cw) for c in classes) + '  ' +
                      ''.join(_f(per[c]['APBEV'], '.2f', cw) for c in classes))
+    tp = o.get('true_positives')
+    if tp:
+        lines.append('(ranking by 3D IoU: the matched predictions ranked by their 3D IoU '
+                     'with their GT, boxes unchanged)')
+        lines.append('matched predictions with a 3D IoU above the threshold: ' + ', '.join(
+            f'{c} {tp[c]["iou_ok"]} of {tp[c]["matched"]}' +
+            (f' ({100 * tp[c]["fraction"]:.1f} %)' if tp[c]['fraction'] is not None
+             else '') for c in classes))
     if res.get('candidate_ap'):
         lines += ['-' * len(head),
                   'Without GT: every prediction takes one depth candidate as its depth']
