@@ -54,6 +54,11 @@ model = dict(
     # the camera map's depth is 0.22 m off at 30-60 m, the predicted map's 0.76 m)
     ground_prior='camera_map',
     ground_depth_map='prior',
+    # one residual block in the plane-map predictor instead of the paper's two: the
+    # same AP for 5 % fewer FLOPs (2.71 -> 2.57 GFLOP per image; docs/learning.md, rows
+    # GP1: Car AP3D 25.34 / 22.33 for two training seeds against 21.70 / 22.68, flip
+    # TTA 32.50 / 28.22 against 28.55 / 27.00, after the same 2400 steps)
+    ground_module=dict(num_pred_blocks=1),
     # test time: scores x depth confidence exp(-sigma) (3D boxes ranked by how sure
     # their depth is) and per-class 2D NMS of duplicate queries (docs/learning.md)
     test_cfg=dict(max_per_img=50, score_thr=0.05, depth_score=True, nms_iou_thr=0.5))

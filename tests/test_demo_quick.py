@@ -418,3 +418,17 @@ def test_precise_bn_experiment_config_builds_its_hook():
     hooks = [HOOKS.build(h) for h in cfg.custom_hooks]
     assert [type(h).__name__ for h in hooks] == ['PreciseBNHook']
     assert hooks[0].num_samples == 200 and hooks[0].interval is None
+
+
+def test_main_job_config_has_one_predictor_block_and_the_base_two():
+    """The main job's small config predicts the plane map with one residual block (a
+    speed lever, docs/learning.md rows GP1); the small base keeps the paper's two."""
+    from mmengine.config import Config
+
+    import monogae  # noqa: F401
+    from mmdet3d.registry import MODELS
+    main = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py'))
+    base = Config.fromfile(osp.join(ROOT, 'configs', '_base_', 'models',
+                                    'monogae_r18_small.py'))
+    assert len(MODELS.build(main.model).ground_module.predictor) == 1
+    assert len(MODELS.build(base.model).ground_module.predictor) == 2
