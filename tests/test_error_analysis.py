@@ -14,6 +14,7 @@ from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze, candid
                                                format_error_tables,
                                                format_oracle_table,
                                                heading_errors_deg, match_frame,
+                                               match_frames,
                                                oracle_annos, prediction_record,
                                                prepare_annos, protocol_from_metric,
                                                ranking_annos)
@@ -315,7 +316,8 @@ def test_ranking_oracle_and_true_positives(tmp_path):
         gc[far] *= 1.15
         gc[:, 1] += b[:, 4] / 2
         b[:, :3] = gc
-        p['scores_3d'] = torch.where(far, 0.9, 0.3) + 0.001 * torch.rand(len(b))
+        p['scores_3d'] = torch.where(far, 0.9, 0.3) + 0.001 * torch.rand(
+            len(b), generator=torch.Generator().manual_seed(i))
         s['pred_instances']['scores'] = p['scores_3d'].clone()
     records = [prediction_record(s) for s in samples]
     protocol = AnalysisProtocol()
@@ -331,17 +333,11 @@ def test_ranking_oracle_and_true_positives(tmp_path):
         assert rows['ranking'][cls]['AP3D'] > rows['none'][cls]['AP3D'] + 10
         assert rows['ranking'][cls]['AP3D'] == pytest.approx(
             100.0 * tp[cls]['iou_ok'] / n, abs=5.0)
-    ranked = ranking_annos(inp.gts, inp.dts, [np.asarray(m) for m in
-                                              match_frames_of(inp)])
+    ranked = ranking_annos(inp.gts, inp.dts, match_frames(inp.gts, inp.dts, inp.classes))
     np.testing.assert_array_equal(ranked[0]['location'], inp.dts[0]['location'])
     assert ranked[0]['score'].min() > 1.0  # every prediction matched here
     text = format_oracle_table(res)
     assert 'ranking by 3D IoU' in text and 'above the threshold' in text
-
-
-def match_frames_of(inp):
-    from monogae.evaluation.error_analysis import match_frames
-    return match_frames(inp.gts, inp.dts, inp.classes, 0.5)
 
 
 # --------------------------------------------------------------------------- CLI

@@ -54,7 +54,8 @@ __all__ = [
     'DISTANCE_BINS', 'ORACLE_ROWS', 'AnalysisProtocol', 'protocol_from_metric',
     'prediction_record', 'prepare_annos', 'depth_candidate_names', 'match_frame',
     'match_frames', 'error_table', 'error_statistics', 'oracle_annos', 'oracle_ap',
-    'candidate_annos', 'candidate_ap', 'ranking_annos', 'true_positives',
+    'candidate_annos', 'candidate_ap', 'matched_ious', 'ranking_annos',
+    'true_positives',
     'analyze', 'format_error_tables', 'format_oracle_table', 'bin_label', 'json_safe'
 ]
 
@@ -636,29 +637,36 @@ def _boxes_3d(annos: Mapping) -> np.ndarray:
                            np.asarray(annos['rotation_y'], np.float64).reshape(-1, 1)], 1)
 
 
-def _matched_iou_3d(g: Mapping, d: Mapping, m: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """``(k, iou)``: indices of the matched predictions of one frame and the 3D IoU of
-    each with its matched GT."""
-    m = np.asarray(m, dtype=np.int64).reshape(-1)
-    k = np.nonzero(m >= 0)[0]
-    if not len(k):
-        return k, np.zeros(0)
-    iou = d3_box_overlap(_boxes_3d(d)[k], _boxes_3d(g)[m[k]])
-    return k, np.diag(iou).astype(np.float64)
+def matched_ious(gts: Sequence[Mapping], dts: Sequence[Mapping],
+                 matches: Sequence[np.ndarray]) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """Per frame ``(k, iou)``: the indices of the matched predictions and the 3D IoU of
+    each with its matched GT (float64, :func:`.overlaps.d3_box_overlap`, the metric's
+    overlap)."""
+    out = []
+    for g, d, m in zip(gts, dts, matches):
+        m = np.asarray(m, dtype=np.int64).reshape(-1)
+        k = np.nonzero(m >= 0)[0]
+        iou = np.diag(d3_box_overlap(_boxes_3d(d)[k], _boxes_3d(g)[m[k]])) if len(k) \
+            else np.zeros(0)
+        out.append((k, np.asarray(iou, np.float64)))
+    return out
 
 
 def ranking_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
-                  matches: Sequence[np.ndarray]) -> List[dict]:
+                  matches: Sequence[np.ndarray],
+                  ious: Optional[Sequence[Tuple[np.ndarray, np.ndarray]]] = None
+                  ) -> List[dict]:
     """Detection annos with an oracle ranking: each matched prediction's score becomes
     ``offset + its 3D IoU with the matched GT`` (``offset`` above every score of the
-    frames), the unmatched ones keep theirs; boxes unchanged."""
+    frames), the unmatched ones keep theirs; boxes unchanged.  ``ious``: the
+    :func:`matched_ious` of these frames, when already computed."""
+    ious = matched_ious(gts, dts, matches) if ious is None else ious
     top = max([float(np.max(d['score'])) for d in dts if len(d['score'])] + [0.0])
     offset = max(1.0, top) + 1.0
     out = []
-    for g, d, m in zip(gts, dts, matches):
+    for d, (k, iou) in zip(dts, ious):
         d2 = dict(d)
         score = np.asarray(d['score'], np.float64).reshape(-1).copy()
-        k, iou = _matched_iou_3d(g, d, m)
         score[k] = offset + iou
         d2['score'] = score
         out.append(d2)
@@ -667,13 +675,15 @@ def ranking_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
 
 def true_positives(gts: Sequence[Mapping], dts: Sequence[Mapping],
                    matches: Sequence[np.ndarray], classes: Sequence[str],
-                   iou_3d: Mapping[str, float]) -> Dict[str, dict]:
+                   iou_3d: Mapping[str, float],
+                   ious: Optional[Sequence[Tuple[np.ndarray, np.ndarray]]] = None
+                   ) -> Dict[str, dict]:
     """``{cls: {'matched', 'iou_ok', 'fraction'}}``: matched predictions of each class
     and those whose 3D IoU with their GT reaches ``iou_3d[cls]`` (every GT of the
-    class, as the statistics)."""
+    class, as the statistics); ``ious`` as in :func:`ranking_annos`."""
+    ious = matched_ious(gts, dts, matches) if ious is None else ious
     out = {c: dict(matched=0, iou_ok=0) for c in classes}
-    for g, d, m in zip(gts, dts, matches):
-        k, iou = _matched_iou_3d(g, d, m)
+    for d, (k, iou) in zip(dts, ious):
         if not len(k):
             continue
         names = np.char.lower(np.asarray(d['name'], dtype=str).reshape(-1))[k]
@@ -706,9 +716,10 @@ def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
     res = dict(rows=out, iou_3d=iou_3d,
                iou_bev={cls: float(mo[1, c]) for c, cls in enumerate(classes)})
     if ranking:
-        out['ranking'] = _ap_per_class(gts, ranking_annos(gts, dts, matches), classes,
-                                       protocol)
-        res['true_positives'] = true_positives(gts, dts, matches, classes, iou_3d)
+        ious = matched_ious(gts, dts, matches)
+        out['ranking'] = _ap_per_class(gts, ranking_annos(gts, dts, matches, ious),
+                                       classes, protocol)
+        res['true_positives'] = true_positives(gts, dts, matches, classes, iou_3d, ious)
     return res
 
 

@@ -146,7 +146,8 @@ def _project_sampled(value_proj: torch.nn.Linear, sampled: Tensor, num_heads: in
     ``sampled`` ``(bs, nq * heads, C + 1)`` (or ``(bs, nq, heads * (C + 1))``): per
     head, the attention-weighted bilinear samples of the keys ``(C)`` and of a ones
     channel (the total weight of the in-bounds sampling corners, which scales the bias
-    exactly as sampling projected values does).  Returns ``(bs, nq, C_out)``, ``C_out = value_proj.out_features``.
+    exactly as sampling projected values does).  Returns ``(bs, nq, C_out)``,
+    ``C_out = value_proj.out_features``.
     """
     c_in = value_proj.in_features
     bs = sampled.shape[0]
