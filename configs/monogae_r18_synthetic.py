@@ -98,8 +98,15 @@ train_pipeline[4]['refined_cells_only'] = True
 train_pipeline.insert(-1, prior_step)
 test_pipeline.insert(-1, prior_step)
 camera_ground_points = 'dair_v2x_i_camera_ground_points.pkl'  # relative to data_root
-train_dataloader = dict(batch_size=2, dataset=dict(
-    pipeline=train_pipeline, camera_ground_points=camera_ground_points))
+# The training frames are prepared in the training process and kept in memory, one per
+# frame and flip (cache_samples, monogae.datasets.sample_cache: the same samples as
+# without it), without data-loader workers: on a 2-core CPU the workers share the cores
+# with the step's two threads and slow each step more than the pipeline costs
+# (docs/learning.md, sixteenth session: 0.393 -> 0.305 s a step in the third epoch;
+# about 80 MB for the 400 synthetic frames at 320x192).
+train_dataloader = dict(batch_size=2, num_workers=0, persistent_workers=False, dataset=dict(
+    pipeline=train_pipeline, camera_ground_points=camera_ground_points,
+    cache_samples=True))
 val_dataloader = dict(dataset=dict(pipeline=test_pipeline,
                                    camera_ground_points=camera_ground_points))
 test_dataloader = val_dataloader

@@ -204,20 +204,24 @@ def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
 
 
 def test_loader_workers_of_the_training_stage(tmp_path, monkeypatch):
-    """--loader-workers: the training data loader's worker processes (default 2; with 0
-    no persistent workers, otherwise the config's setting is left alone); --workers
-    stays the data stages' option; negative is refused."""
+    """--loader-workers: the training data loader's worker processes (default: the
+    config's, 0 for the main job's, no option passed; with 0 no persistent workers, with
+    more persistent ones, which keep their sample caches); --workers stays the data
+    stages' option; negative is refused."""
     import pytest
     demo, src, calls = _intercepted_demo(tmp_path, monkeypatch)
     base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
-    for extra, want in (([], ('2', None)), (['--loader-workers', '0'], ('0', 'False')),
-                        (['--workers', '3'], ('2', None))):
+    for extra, want in (([], (None, None)), (['--loader-workers', '0'], ('0', 'False')),
+                        (['--loader-workers', '2'], ('2', 'True')),
+                        (['--workers', '3'], (None, None))):
         calls.clear()
         with pytest.raises(_Stop):
             demo.main(base + extra)
         (name, cmd, _), = calls
         assert name == 'train'
-        assert f'train_dataloader.num_workers={want[0]}' in cmd
+        workers = [o for o in cmd if o.startswith('train_dataloader.num_workers=')]
+        assert workers == ([] if want[0] is None else
+                           [f'train_dataloader.num_workers={want[0]}'])
         persistent = [o for o in cmd if o.startswith('train_dataloader.persistent_workers=')]
         assert persistent == ([] if want[1] is None else
                               [f'train_dataloader.persistent_workers={want[1]}'])

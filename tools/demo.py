@@ -49,13 +49,13 @@ def parse_args(argv=None):
                         'spread of an A/B row)')
     p.add_argument('--workers', type=int, default=2,
                    help='worker processes of the synthetic-data and converter stages')
-    p.add_argument('--loader-workers', type=int, default=2,
-                   help='data-loader worker processes of the training stage (0: frames '
-                        'prepared in the training process). The augmentation is seeded '
-                        'per frame, so the count does not change the run. Short '
-                        'interleaved runs stepped faster without workers (0.51 against '
-                        '0.58 s), a whole main job did not (1190 against 1106 s on a '
-                        'drifting host): the default stays 2 (docs/learning.md)')
+    p.add_argument('--loader-workers', type=int, default=None,
+                   help='data-loader worker processes of the training stage (default: the '
+                        "config's; the small config: 0, the frames prepared in the "
+                        'training process and cached, one per frame and flip). The '
+                        'augmentation is seeded per frame, so the count does not change '
+                        'the run. With the cache and no workers a step is 0.305 s against '
+                        '0.393 s with 2 workers (third epoch, docs/learning.md)')
     p.add_argument('--config', default=CONFIG)
     p.add_argument('--eval-split', choices=['val', 'train'], default='val',
                    help='train: evaluate on the training frames (overfitting check)')
@@ -223,14 +223,15 @@ DECAY_AT = 0.9
 
 
 def loader_options(workers):
-    """``--cfg-options`` of the training data loader's worker processes; without
-    workers also no persistent workers (which need one), else the config's setting."""
+    """``--cfg-options`` of the training data loader's worker processes (None: the
+    config's); without workers no persistent workers (which need one), with workers
+    persistent ones (each keeps its sample cache over the epochs)."""
+    if workers is None:
+        return []
     if workers < 0:
         raise SystemExit(f'[demo] --loader-workers {workers}: must be >= 0')
-    opts = [f'train_dataloader.num_workers={workers}']
-    if workers == 0:
-        opts.append('train_dataloader.persistent_workers=False')
-    return opts
+    return [f'train_dataloader.num_workers={workers}',
+            f'train_dataloader.persistent_workers={workers > 0}']
 
 
 def schedule_options(schedulers, epochs):
@@ -363,12 +364,15 @@ def main(argv=None):
     # (a validation interval beyond the last epoch: no validation during training)
     v['val_interval'] = args.val_interval or v['val_interval'] or e + 1
     train_seed = args.seed if args.train_seed is None else args.train_seed
-    settings = dict(v, eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
-                    seed=args.seed, train_seed=train_seed, config=args.config,
-                    loader_workers=args.loader_workers,
-                    cfg_options=args.cfg_options)
     from mmengine.config import Config
     cfg = Config.fromfile(args.config)
+    loader_workers = args.loader_workers
+    if loader_workers is None:
+        loader_workers = cfg.train_dataloader.get('num_workers', 0)
+    settings = dict(v, eval_split=args.eval_split, flip=not args.no_flip, lr=args.lr,
+                    seed=args.seed, train_seed=train_seed, config=args.config,
+                    loader_workers=loader_workers,
+                    cfg_options=args.cfg_options)
     opts = data_opts + [f'train_cfg.max_epochs={e}',
                         f'train_cfg.val_interval={v["val_interval"]}',
                         ] + loader_options(args.loader_workers) + [

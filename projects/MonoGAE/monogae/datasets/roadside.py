@@ -33,6 +33,7 @@ from mmengine.logging import print_log
 from ..ground.camera_prior import (load_camera_ground_points, match_camera,
                                    points_without_frame)
 
+from .sample_cache import SampleCache
 from .converters.dair_v2x_i import CLASSES as DAIR_CLASSES
 from .converters.rope3d import CLASSES as ROPE3D_CLASSES
 
@@ -64,9 +65,11 @@ class RoadsideMono3DDataset(Det3DDataset):
                  filter_empty_gt: bool = True,
                  test_mode: bool = False,
                  camera_ground_points: Optional[str] = None,
+                 cache_samples: bool = False,
                  **kwargs) -> None:
         self.camera_ground_points = camera_ground_points
         self._cameras = None
+        self._sample_cache = None
         if camera_ground_points is not None:
             path = camera_ground_points
             if not osp.isabs(path) and data_root:
@@ -87,6 +90,8 @@ class RoadsideMono3DDataset(Det3DDataset):
         # Det3DDataset writes these into a copy of the metainfo (a no-op): store them
         self._metainfo['box_type_3d'] = box_type_3d
         self._metainfo['label_mapping'] = self.label_mapping
+        self._sample_cache = SampleCache(self.pipeline, f'{type(self).__name__} '
+                                         f'({self.ann_file})') if cache_samples else None
 
     # ------------------------------------------------------------------ loading
     def load_data_list(self) -> List[dict]:
@@ -204,6 +209,9 @@ class RoadsideMono3DDataset(Det3DDataset):
         """As mmdet3d, but a failing pipeline (e.g. a missing or corrupt image) raises an
         error naming the frame and the image file."""
         try:
+            if self._sample_cache is not None:
+                return self._sample_cache.get(
+                    int(index), lambda pipeline: self._prepare_with(pipeline, index))
             return super().prepare_data(index)
         except Exception as err:
             info = self.get_data_info(index)
@@ -211,6 +219,21 @@ class RoadsideMono3DDataset(Det3DDataset):
                 f'{type(self).__name__}: cannot prepare {self._where(info)} '
                 f'(image {info.get("img_path")}): {_image_problem(info.get("img_path"), err)}'
             ) from err
+
+
+    def _prepare_with(self, pipeline, index: int):
+        """``Det3DDataset.prepare_data`` with another pipeline (the sample cache's)."""
+        own = self.pipeline
+        self.pipeline = pipeline
+        try:
+            return super().prepare_data(index)
+        finally:
+            self.pipeline = own
+
+    @property
+    def sample_cache(self) -> Optional[SampleCache]:
+        """The cache of prepared frames (``cache_samples=True``), else None."""
+        return self._sample_cache
 
 
 def _image_problem(img_path, err: Exception) -> str:
