@@ -62,7 +62,12 @@ def _hook_worker(rank, port, out):
         res['stopped'] = True
     with open(osp.join(out, f'{rank}.json'), 'w') as f:
         json.dump(res, f)
+    # both ranks done with their collectives before either tears gloo down, and no C++
+    # static destructors at exit: one such worker aborted once in CI at its exit
+    # ("terminate called without an active exception"), after its results were written
+    dist.barrier()
     dist.destroy_process_group()
+    os._exit(0)
 
 
 @pytest.mark.slow  # ~10 s: two processes import the plugin
@@ -237,7 +242,12 @@ def _sync_bn_worker(rank, port, out):
     res['eval'] = net(x[rank:rank + 1]).detach().tolist()
     with open(osp.join(out, f'{rank}.json'), 'w') as f:
         json.dump(res, f)
+    # both ranks done with their collectives before either tears gloo down, and no C++
+    # static destructors at exit: one such worker aborted once in CI at its exit
+    # ("terminate called without an active exception"), after its results were written
+    dist.barrier()
     dist.destroy_process_group()
+    os._exit(0)
 
 
 def test_cpu_sync_batchnorm_two_processes_equal_one_batch(tmp_path):
