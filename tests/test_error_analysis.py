@@ -17,7 +17,7 @@ from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze, candid
                                                match_frames,
                                                oracle_annos, prediction_record,
                                                prepare_annos, protocol_from_metric,
-                                               ranking_annos)
+                                               matched_only_annos, ranking_annos)
 from monogae.evaluation.info_io import project_boxes_2d
 from monogae.evaluation.metrics import RoadsideKittiMetric
 from test_eval_info_io import (CLASSES, K, IMG, gt_as_predictions,
@@ -338,6 +338,58 @@ def test_ranking_oracle_and_true_positives(tmp_path):
     assert ranked[0]['score'].min() > 1.0  # every prediction matched here
     text = format_oracle_table(res)
     assert 'ranking by 3D IoU' in text and 'above the threshold' in text
+    assert 'unmatched removed' in text
+
+
+def test_unmatched_removed_oracle(tmp_path):
+    """Exact predictions scored below 0.45 plus, in every frame, a false positive (a Car)
+    far from any GT scored 0.9: the model's AP is lowered by them, the row 'unmatched removed'
+    gives the exact boxes' AP back; the matched predictions are untouched."""
+    frames = make_frames(30, CLASSES)
+    path = write_info(tmp_path / 'info.pkl', frames, CLASSES)
+    protocol = AnalysisProtocol()
+    exact = prepare_annos([prediction_record(s) for s in gt_as_predictions(frames, CLASSES)],
+                          path, protocol)
+    base = analyze(exact.gts, exact.dts, exact.cam2imgs, exact.classes, protocol,
+                   exact.names)['oracle']['rows']['none']
+    samples = gt_as_predictions(frames, CLASSES)
+    for s in samples:
+        if not len(s['pred_instances_3d']['labels_3d']):
+            continue
+        for key in ('pred_instances_3d', 'pred_instances'):
+            p = s[key]
+            for k in list(p.keys()):
+                v = p[k]
+                t = getattr(v, 'tensor', v)
+                dup = torch.cat([t, t[:1]], 0)
+                if k in ('bboxes_3d', ):
+                    dup[-1, 0] += 30.0  # 30 m to the side: no GT near it
+                elif k == 'bboxes':
+                    dup[-1] = torch.tensor([0.0, 0.0, 40.0, 40.0])  # a corner: no GT
+                elif k.startswith('score'):
+                    dup[:-1], dup[-1] = 0.5 * t, 0.9  # the exact ones below 0.45
+                p[k] = type(v)(dup, box_dim=v.box_dim, origin=(0.5, 1.0, 0.5)) \
+                    if hasattr(v, 'tensor') else dup
+    records = [prediction_record(s) for s in samples]
+    inp = prepare_annos(records, path, protocol)
+    res = analyze(inp.gts, inp.dts, inp.cam2imgs, inp.classes, protocol, inp.names)
+    rows = res['oracle']['rows']
+    fp_classes = {CLASSES[int(s['pred_instances_3d']['labels_3d'][-1])] for s in samples
+                  if len(s['pred_instances_3d']['labels_3d'])}
+    assert fp_classes == {'Car'}  # each frame's first object, copied
+    for cls in CLASSES:
+        assert base[cls]['AP3D'] > 50
+        assert rows['matched_only'][cls]['AP3D'] == pytest.approx(base[cls]['AP3D'])
+        if cls in fp_classes:
+            assert rows['none'][cls]['AP3D'] < base[cls]['AP3D'] - 5
+        else:
+            assert rows['none'][cls]['AP3D'] == pytest.approx(base[cls]['AP3D'])
+    matches = match_frames(inp.gts, inp.dts, inp.classes)
+    kept = matched_only_annos(inp.dts, matches)
+    assert all(len(k['score']) < len(d['score']) and not np.any(np.isclose(k['score'], 0.9))
+               for k, d in zip(kept, inp.dts) if len(d['score']))
+    np.testing.assert_array_equal(kept[0]['location'], inp.dts[0]['location'][:-1])
+    assert res['oracle']['replaced']['matched_only'] == ['unmatched']
 
 
 # --------------------------------------------------------------------------- CLI
@@ -387,7 +439,7 @@ def test_cli_end_to_end(tiny_run, capsys):
         assert res['errors'][cls]['all']['n_gt'] == sum(
             res['errors'][cls][b]['n_gt'] for b in res['bin_labels'][:-1])
     assert set(res['oracle']['rows']) == {'none', 'depth', 'center', 'size', 'heading',
-                                          'all', 'ranking'}
+                                          'all', 'ranking', 'matched_only'}
     n_pred = sum(res['errors'][c]['all']['n_unmatched_pred'] +
                  res['errors'][c]['all']['n_matched'] for c in CLASSES)
     assert n_pred > 0  # the random model's predictions arrived

@@ -34,7 +34,9 @@ model; ``tools/analyze_errors.py`` runs a checkpoint and calls :func:`analyze`.
    (above every unmatched prediction; boxes unchanged: what a perfect confidence
    would give), and how many matched predictions reach the class's 3D IoU threshold.
    Two models with the same count of such boxes can differ by several AP points in
-   their ranking alone.
+   their ranking alone.  The row ``unmatched removed`` (:func:`matched_only_annos`)
+   is the AP without the predictions that match no GT (2D IoU < 0.5 with every GT of
+   their class, or a duplicate of a matched one): what the false positives cost.
 """
 from __future__ import annotations
 
@@ -55,7 +57,7 @@ __all__ = [
     'prediction_record', 'prepare_annos', 'depth_candidate_names', 'match_frame',
     'match_frames', 'error_table', 'error_statistics', 'oracle_annos', 'oracle_ap',
     'candidate_annos', 'candidate_ap', 'matched_ious', 'ranking_annos',
-    'true_positives',
+    'matched_only_annos', 'true_positives',
     'analyze', 'format_error_tables', 'format_oracle_table', 'bin_label', 'json_safe'
 ]
 
@@ -673,6 +675,25 @@ def ranking_annos(gts: Sequence[Mapping], dts: Sequence[Mapping],
     return out
 
 
+def matched_only_annos(dts: Sequence[Mapping],
+                       matches: Sequence[np.ndarray]) -> List[dict]:
+    """Detection annos without their unmatched predictions (every per-prediction
+    field, i.e. each array whose first dimension is the number of scores, filtered);
+    the matched ones unchanged, scores included."""
+    out = []
+    for d, m in zip(dts, matches):
+        n = len(np.asarray(d['score']).reshape(-1))
+        keep = np.asarray(m, dtype=np.int64).reshape(-1) >= 0
+        if len(keep) != n:
+            raise ValueError(f'matched_only_annos: {len(keep)} matches for {n} predictions')
+        d2 = {}
+        for key, v in d.items():
+            a = np.asarray(v) if isinstance(v, (list, tuple, np.ndarray)) else None
+            d2[key] = a[keep] if a is not None and a.ndim and a.shape[0] == n else v
+        out.append(d2)
+    return out
+
+
 def true_positives(gts: Sequence[Mapping], dts: Sequence[Mapping],
                    matches: Sequence[np.ndarray], classes: Sequence[str],
                    iou_3d: Mapping[str, float],
@@ -704,8 +725,9 @@ def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
     """``{row: {cls: {'AP3D': AP, 'APBEV': AP}}}`` (percent, |R40 by default, at
     ``protocol.level``, the protocol's IoU thresholds; ``evaluate_kitti``, the code of
     ``RoadsideKittiMetric``) for each oracle row (:data:`ORACLE_ROWS`); with
-    ``ranking`` also the row ``'ranking'`` (:func:`ranking_annos`) and
-    ``true_positives`` (:func:`true_positives`)."""
+    ``ranking`` also the rows ``'ranking'`` (:func:`ranking_annos`) and
+    ``'matched_only'`` (:func:`matched_only_annos`) and ``true_positives``
+    (:func:`true_positives`)."""
     iou = _first_setting(protocol.iou_thresholds, classes)
     mo = parse_iou_settings(iou, classes)[0]  # (3, C): bbox, bev, 3d
     out = {}
@@ -719,6 +741,8 @@ def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
         ious = matched_ious(gts, dts, matches)
         out['ranking'] = _ap_per_class(gts, ranking_annos(gts, dts, matches, ious),
                                        classes, protocol)
+        out['matched_only'] = _ap_per_class(gts, matched_only_annos(dts, matches),
+                                            classes, protocol)
         res['true_positives'] = true_positives(gts, dts, matches, classes, iou_3d, ious)
     return res
 
@@ -797,7 +821,7 @@ def analyze(gts: Sequence[Mapping], dts: Sequence[Mapping],
         o.update(metric=f'AP3D_{protocol.metric}_{protocol.level.name}',
                  level=protocol.level.name,
                  replaced=dict({k: list(v) for k, v in ORACLE_ROWS.items()},
-                               ranking=['score']),
+                               ranking=['score'], matched_only=['unmatched']),
                  n_matched=_matched_per_class(dts, matches, classes))
         res['oracle'] = o
         if res['depth_candidates']:
@@ -919,7 +943,7 @@ def format_error_tables(res: Mapping) -> str:
 
 _ROW_NAMES = {'none': 'none (model)', 'depth': 'depth', 'center': 'projected centre',
               'size': '3D size', 'heading': 'heading', 'all': 'all',
-              'ranking': 'ranking by 3D IoU'}
+              'ranking': 'ranking by 3D IoU', 'matched_only': 'unmatched removed'}
 
 
 def format_oracle_table(res: Mapping) -> str:
@@ -945,7 +969,8 @@ def format_oracle_table(res: Mapping) -> str:
     tp = o.get('true_positives')
     if tp:
         lines.append('(ranking by 3D IoU: the matched predictions ranked by their 3D IoU '
-                     'with their GT, boxes unchanged)')
+                     'with their GT, boxes unchanged; unmatched removed: the predictions '
+                     'without a 2D match left out)')
         lines.append('matched predictions with a 3D IoU above the threshold: ' + ', '.join(
             f'{c} {tp[c]["iou_ok"]} of {tp[c]["matched"]}' +
             (f' ({100 * tp[c]["fraction"]:.1f} %)' if tp[c]['fraction'] is not None
