@@ -807,3 +807,40 @@ def test_decoder_fine_level_changes_the_decoder_output_only():
         else:
             assert calls == []
             assert torch.equal(a['hidden_states'], b['hidden_states'])
+
+
+@pytest.mark.parametrize('scale', [0.0, 0.25, 1.0])
+def test_center_depth_grad_passes_a_share_of_the_ground_depth_gradient(scale):
+    """center_depth_grad = s: the ground-plane depth candidate's gradient reaches the
+    projected centre s times (0: detached, the default), the forward pass unchanged;
+    the height (size residual) stays detached."""
+    head = _model(depth='denorm').bbox_head
+    head.center_depth_grad = scale
+    cam = [[500., 0, 240, 0], [0, 500., 144, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    metas = [dict(img_shape=(288, 480), cam2img=cam, denorm=[0.0, -1.0, 0.0, 6.0])]
+    torch.manual_seed(0)
+
+    def run(grad_scale):
+        head.center_depth_grad = grad_scale
+        # (layers, batch, queries, ...)
+        center = torch.tensor([[[[0.4, 0.6], [0.55, 0.7]]]], requires_grad=True)
+        dim_res = torch.zeros(1, 1, 2, 3, requires_grad=True)
+        res = dict(cls=torch.zeros(1, 1, 2, 3), center=center, dim_res=dim_res,
+                   depth_logit=torch.zeros(1, 1, 2), depth_log_var=torch.zeros(1, 1, 2),
+                   ground_log_var=torch.zeros(1, 1, 2))
+        out = head._finalize_depth(res, None, metas)
+        if out['depth_ground'].requires_grad:  # not with the centre detached
+            out['depth_ground'].sum().backward()
+        return out['depth_ground'].detach(), center.grad, dim_res.grad
+
+    d1, g1, _ = run(1.0)
+    assert g1 is not None and g1[..., 1].abs().min() > 0  # depth depends on v
+    d, g, gdim = run(scale)
+    assert torch.equal(d, d1)
+    if scale == 0:
+        assert g is None or not g.any()
+    else:
+        assert torch.allclose(g, scale * g1)
+    assert gdim is None or not gdim.any()
+    with pytest.raises(ValueError, match='center_depth_grad'):
+        _model(depth='denorm', seed=0).bbox_head.__class__(center_depth_grad=-1.0)

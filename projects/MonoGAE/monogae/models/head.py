@@ -55,7 +55,7 @@ from .hybrid import repeat_targets
 from .coder import (as_cam2img_tensor, bin_to_angle, boxes_to_original,
                     center_lrtb_to_xyxy, decode_boxes, depth_to_logit, encode_targets)
 
-__all__ = ['MonoGAEHead', 'threshold_scores', 'keypoint_targets',
+__all__ = ['MonoGAEHead', 'scale_grad', 'threshold_scores', 'keypoint_targets',
            'center_weights_by_depth']
 
 
@@ -137,6 +137,17 @@ def _default_assigner() -> dict:
         ])
 
 
+def scale_grad(x: Tensor, scale: float) -> Tensor:
+    """``x`` in the forward pass, ``scale`` times its gradient in the backward pass
+    (``scale = 0``: ``x.detach()``)."""
+    if scale == 0:
+        return x.detach()
+    if scale == 1:
+        return x
+    d = x.detach()
+    return d + scale * (x - d)
+
+
 @MODELS.register_module()
 class MonoGAEHead(BaseModule):
     """MonoGAE head (see the module docstring).
@@ -175,6 +186,12 @@ class MonoGAEHead(BaseModule):
             depth (:func:`center_weights_by_depth`; ``(1, 2)``: each centre error
             weighed by what it costs in metres, laterally and through the ground
             plane), in this head and the dense head.  None: every object alike.
+        center_depth_grad (float): the share of the ground-plane depth losses' gradient
+            that reaches the projected centre (and, with ``depth_from_corners``, the
+            keypoints) through the ray-plane intersection: 0 (default) detaches them;
+            ``s > 0`` passes ``s`` times the gradient (:func:`scale_grad`), so the depth
+            losses, which weigh a centre error by what it costs in metres, also train
+            the centre.  The height and the plane map stay detached.
         with_quality (bool): a quality branch per decoder layer predicts the 3D IoU of
             each query's decoded box with its matched object (:meth:`matched_iou_3d`,
             the target detached; ``loss_quality``, a sigmoid cross-entropy with the
@@ -211,6 +228,7 @@ class MonoGAEHead(BaseModule):
                  with_keypoints: bool = False,
                  depth_from_corners: bool = False,
                  center_depth_weighting: Optional[Sequence[float]] = None,
+                 center_depth_grad: float = 0.0,
                  with_quality: bool = False,
                  loss_quality: dict = dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True,
                                            loss_weight=1.0),
@@ -253,6 +271,10 @@ class MonoGAEHead(BaseModule):
                 raise ValueError('center_depth_weighting must be two finite exponents '
                                  f'(p_u, p_v), got {center_depth_weighting!r}')
         self.center_depth_weighting = center_depth_weighting
+        self.center_depth_grad = float(center_depth_grad)
+        if not (math.isfinite(self.center_depth_grad) and self.center_depth_grad >= 0):
+            raise ValueError(f'center_depth_grad must be finite and >= 0, got '
+                             f'{center_depth_grad!r}')
         self.with_quality = bool(with_quality)
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
@@ -518,12 +540,14 @@ class MonoGAEHead(BaseModule):
             # before matching; the class-mean heights of one dataset are close).  Centre,
             # height and plane map are detached: the depth losses must not pull the
             # projected centre, the size or the plane map away from their own targets
-            # (measured: without it the centre and ground-map losses stall).
+            # (measured: without it the centre and ground-map losses stall); the
+            # centre gets center_depth_grad times their gradient (0: none).
             cls = res['cls'].detach().argmax(-1)
             height = (self.mean_size[cls][..., 1] +
                       res['dim_res'][..., 1].detach()).clamp(min=0.1)
+            center = scale_grad(res['center'], self.center_depth_grad)
             g_depth, valid = self.ground_depth(
-                res['center'].detach(), height, batch_img_metas,
+                center, height, batch_img_metas,
                 ground_map.detach() if ground_map is not None else None)
             res['depth_direct'], res['log_var_direct'] = res['depth'], res['depth_log_var']
             res['depth_ground'], res['log_var_ground'] = g_depth, ground_log_var
@@ -532,7 +556,7 @@ class MonoGAEHead(BaseModule):
             # predict_by_feat reports it for the selected predictions only)
             if 'kpt' in res and corners_log_var is not None:
                 res['depth_corners'], res['corners_valid'] = self.corner_ground_depth(
-                    res['center'].detach(), res['kpt'].detach(), batch_img_metas,
+                    center, scale_grad(res['kpt'], self.center_depth_grad), batch_img_metas,
                     ground_map.detach() if ground_map is not None else None)
             # uncertainty-weighted ensemble (inverse variance of the Laplacian scales,
             # as MonoFlex combines its depth candidates).  The weights use the
