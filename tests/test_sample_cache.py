@@ -116,3 +116,18 @@ def test_no_flip_pipeline_caches_one_output_per_frame(root):
             assert not sample.metainfo.get('flip', False)
     assert cached.sample_cache.num_cached == len(cached)
     assert cached.sample_cache.hits == len(cached)
+
+
+def test_a_transform_changed_in_place_empties_the_cache(root):
+    """ProgressiveResizeHook sets a new scale on the pipeline's ResizeMono3D: the cached
+    frames of the old scale are dropped, the new ones have the new size."""
+    cached, _ = _train_dataset(root, cache_samples=True)
+    idx = SeededIndex(1, 5)
+    assert tuple(cached[idx]['inputs']['img'].shape[1:]) == (192, 320)
+    resize = [t for t in cached.pipeline.transforms if type(t).__name__ == 'ResizeMono3D']
+    assert len(resize) == 1
+    resize[0].scale = (256, 160)
+    assert tuple(cached[idx]['inputs']['img'].shape[1:]) == (160, 256)
+    assert cached.sample_cache.clears == 1 and cached.sample_cache.num_cached == 1
+    assert tuple(cached[idx]['inputs']['img'].shape[1:]) == (160, 256)
+    assert cached.sample_cache.hits == 1

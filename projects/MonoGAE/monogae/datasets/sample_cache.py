@@ -18,6 +18,10 @@ output is prepared with the flip forced, the global random states restored
 afterwards.  So under the training loop's per-frame seeds a cached run sees the very
 samples of an uncached one (tests/test_sample_cache.py).
 
+A transform changed in place after outputs were cached (``ProgressiveResizeHook``
+sets a new input scale) empties the cache: the transforms' settings (their reprs) are
+compared at every draw.
+
 Memory: one output per frame and flip, held by each process that reads the dataset
 (every data-loader worker keeps its own cache): about 0.25 MB per output for a 320x192
 input (``num_cached`` / ``cached_bytes``).  Meant for small datasets such as the
@@ -108,9 +112,23 @@ class SampleCache:
                 steps = list(transforms)
                 steps[flips[0]] = forced
                 self._pipelines[flipped] = _Chain(steps)
+        self._transforms = transforms
         self._store: Dict[Tuple[Hashable, bool], object] = {}
+        self._signature = self.signature()
         self.hits = 0
         self.misses = 0
+        self.clears = 0
+
+    def signature(self) -> Tuple[str, ...]:
+        """The settings of the pipeline's transforms (their reprs).  A transform
+        changed in place (e.g. ``ProgressiveResizeHook`` setting a new scale) changes
+        it, and :meth:`get` then empties the cache."""
+        return tuple(repr(t) for t in self._transforms)
+
+    def clear(self) -> None:
+        """Forget every cached output."""
+        self._store.clear()
+        self.clears += 1
 
     @property
     def num_cached(self) -> int:
@@ -137,6 +155,10 @@ class SampleCache:
         miss consume the same random numbers.
         """
         flipped = self.draw_flip()
+        sig = self.signature()
+        if sig != self._signature:  # a transform was changed: the outputs are stale
+            self.clear()
+            self._signature = sig
         entry = (key, flipped)
         if entry in self._store:
             self.hits += 1
