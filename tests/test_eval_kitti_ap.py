@@ -256,3 +256,30 @@ def test_bad_input_errors():
     with pytest.raises(ValueError, match="'score' missing"):
         evaluate_kitti(gts, missing, CLASSES, IOU)
     assert KITTI_DIFFICULTIES[1].min_height == 25
+
+
+def test_numba_kernels_are_mmdet3ds_compiled_with_a_cache():
+    """monogae.evaluation.numba_kernels: mmdet3d's kernels re-jitted with cache=True
+    (numba's on-disk cache, not its NullCache), the same results as mmdet3d's own."""
+    from mmdet3d.evaluation.functional.kitti_utils import eval as kitti_eval
+    from numba.core.caching import NullCache
+
+    from monogae.evaluation.numba_kernels import kernels
+    k = kernels()
+    for name in ('get_thresholds', 'image_box_overlap', 'compute_statistics_jit',
+                 'fused_compute_statistics'):
+        fn = getattr(k, name)
+        assert fn is not getattr(kitti_eval, name), name
+        assert not isinstance(fn._cache, NullCache), name
+    rng = np.random.default_rng(0)
+    a = np.sort(rng.uniform(0, 100, (7, 4)).reshape(7, 2, 2), axis=1).reshape(7, 4)
+    b = np.sort(rng.uniform(0, 100, (5, 4)).reshape(5, 2, 2), axis=1).reshape(5, 4)
+    a, b = a[:, [0, 2, 1, 3]], b[:, [0, 2, 1, 3]]  # x1, y1, x2, y2
+    for crit in (-1, 0, 1):
+        np.testing.assert_array_equal(k.image_box_overlap(a, b, crit),
+                                      kitti_eval.image_box_overlap(a, b, crit))
+    scores = rng.uniform(0, 1, 50)
+    assert k.get_thresholds(scores, 30) == kitti_eval.get_thresholds(scores, 30)
+    # mmdet3d's module itself is left as it was
+    assert kitti_eval.fused_compute_statistics.py_func.__globals__[
+        'compute_statistics_jit'] is kitti_eval.compute_statistics_jit

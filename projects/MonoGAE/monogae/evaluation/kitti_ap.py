@@ -267,9 +267,12 @@ def kitti_eval_ap(gt_annos: Sequence[Mapping],
         (C, D, S, 41) arrays, ``AP11[t]``/``AP40[t]`` (C, D, S) in percent;
         ``AOS11``/``AOS40`` when ``compute_aos``; ``num_valid_gt`` (C, D).
     """
-    from mmdet3d.evaluation.functional.kitti_utils.eval import (
-        compute_statistics_jit, fused_compute_statistics, get_mAP11, get_mAP40,
-        get_thresholds)
+    from mmdet3d.evaluation.functional.kitti_utils.eval import get_mAP11, get_mAP40
+
+    from .numba_kernels import kernels
+    k = kernels()  # mmdet3d's numba kernels, compiled once per machine
+    compute_statistics_jit, fused_compute_statistics, get_thresholds = \
+        k.compute_statistics_jit, k.fused_compute_statistics, k.get_thresholds
 
     if len(gt_annos) != len(dt_annos):
         raise ValueError(f'{len(gt_annos)} GT frames but {len(dt_annos)} '

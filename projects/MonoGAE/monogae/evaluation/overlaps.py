@@ -280,8 +280,8 @@ def image_box_overlap(boxes: np.ndarray,
         criterion: -1 IoU, 0 over area of ``boxes``, 1 over area of
             ``qboxes``.
     """
-    from mmdet3d.evaluation.functional.kitti_utils.eval import \
-        image_box_overlap as _kitti_image_box_overlap
+    from .numba_kernels import kernels
+    _kitti_image_box_overlap = kernels().image_box_overlap  # mmdet3d's, cached
     boxes = _check_boxes(boxes, 4, 'boxes')
     qboxes = _check_boxes(qboxes, 4, 'qboxes')
     return _kitti_image_box_overlap(boxes, qboxes, criterion)
