@@ -114,7 +114,10 @@ test_dataloader = val_dataloader
 # short CPU schedule: higher lr, 60 epochs, decay at 40 and 52
 max_epochs = 60
 train_cfg = dict(type='EpochBasedTrainLoop', max_epochs=max_epochs, val_interval=20)
-optim_wrapper = dict(optimizer=dict(lr=5e-4), clip_grad=dict(max_norm=1.0))
+# a step whose gradient norm is not finite is skipped (weights unchanged, counted and
+# logged; training stops after 3 in a row): monogae.engine.optim
+optim_wrapper = dict(type='SkipNonFiniteOptimWrapper', optimizer=dict(lr=5e-4),
+                     clip_grad=dict(max_norm=1.0))
 param_scheduler = [
     dict(type='MultiStepLR', begin=0, end=max_epochs, by_epoch=True, milestones=[40, 52],
          gamma=0.1),

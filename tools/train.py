@@ -66,9 +66,11 @@ def build_config(args):
             print_log('AMP training is already enabled in your config.', logger='current',
                       level=logging.WARNING)
         else:
-            assert optim_wrapper == 'OptimWrapper', (
+            # (SkipNonFiniteOptimWrapper: the loss scaler skips non-finite steps on CUDA)
+            assert optim_wrapper in ('OptimWrapper', 'SkipNonFiniteOptimWrapper'), (
                 '`--amp` is only supported when the optimizer wrapper type is '
-                f'`OptimWrapper` but got {optim_wrapper}.')
+                f'`OptimWrapper` or `SkipNonFiniteOptimWrapper` but got {optim_wrapper}.')
+            cfg.optim_wrapper.pop('max_consecutive_skips', None)
             cfg.optim_wrapper.type = 'AmpOptimWrapper'
             cfg.optim_wrapper.loss_scale = 'dynamic'
             if not torch.cuda.is_available():

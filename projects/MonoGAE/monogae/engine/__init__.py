@@ -8,6 +8,7 @@ from .hooks import (DistLossMeanHook, NonFiniteLossHook, PreciseBNHook, Progress
 from .loops import (EpochSampler, ReliableDataset, ReliableEpochBasedTrainLoop, SeededIndex,
                     request_stop, sample_seed, seeded_rng, stop_on_signals)
 from .memory import MemoryMonitorHook, process_memory_kib
+from .optim import SkipNonFiniteOptimWrapper
 from .sync_bn import CPUSyncBatchNorm, CPUSyncBNDistributedDataParallel, convert_cpu_sync_bn
 from .runtime import (check_checkpoint, find_resumable_checkpoint, load_run_config,
                       reliable_train_cfg, remove_stale_temp_files)
@@ -22,5 +23,5 @@ __all__ = [
     'check_checkpoint',
     'find_resumable_checkpoint', 'load_run_config', 'remove_stale_temp_files', 'MemoryMonitorHook',
     'process_memory_kib', 'CPUSyncBatchNorm', 'CPUSyncBNDistributedDataParallel',
-    'convert_cpu_sync_bn'
+    'convert_cpu_sync_bn', 'SkipNonFiniteOptimWrapper'
 ]
