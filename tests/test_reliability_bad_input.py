@@ -10,6 +10,7 @@ import pickle
 import signal
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from mmengine.hooks import Hook
@@ -75,7 +76,9 @@ REASON = {'missing': 'No such file', 'empty': 'empty', 'garbage': 'cannot be dec
 @pytest.mark.parametrize('kind', ['missing', 'empty', 'garbage', 'truncated'])
 def test_bad_image_names_the_file(data, split, kind):
     root, images = data
-    ds = _dataset(root, split)
+    # (without the training set's sample cache, which would hand out the frame read
+    # before the file broke; the cached case is the test below)
+    ds = _dataset(root, split, cache_samples=False)
     idx = 1
     path = ds.get_data_info(idx)['img_path']
     assert ds[idx] is not None
@@ -85,6 +88,28 @@ def test_bad_image_names_the_file(data, split, kind):
     msg = str(e.value)
     assert path in msg and REASON[kind] in msg
     assert f"frame {ds.get_data_info(idx)['frame_id']}" in msg
+
+
+@pytest.mark.parametrize('kind', ['missing', 'truncated'])
+def test_bad_image_names_the_file_with_the_sample_cache(data, kind):
+    """cache_samples=True (the main job's training set): a frame whose image is bad
+    when it is first prepared fails with the same message (a miss runs the pipeline);
+    a frame prepared before stays as it was read."""
+    root, images = data
+    ds = _dataset(root, 'train', cache_samples=True)
+    assert ds.sample_cache is not None
+    good, bad = 0, 2
+    for seed in range(8):  # both flips of the good frame cached (a draw per call)
+        np.random.seed(seed)
+        assert ds[good] is not None
+    assert ds.sample_cache.num_cached == 2
+    path = ds.get_data_info(bad)['img_path']
+    _break(path, kind)
+    with pytest.raises(RuntimeError) as e:
+        ds[bad]
+    assert path in str(e.value) and REASON[kind] in str(e.value)
+    _break(ds.get_data_info(good)['img_path'], kind)
+    assert ds[good] is not None
 
 
 class _Alarm:
