@@ -33,9 +33,9 @@ from mmengine.logging import print_log
 from ..ground.camera_prior import (load_camera_ground_points, match_camera,
                                    points_without_frame)
 
-from .sample_cache import SampleCache
 from .converters.dair_v2x_i import CLASSES as DAIR_CLASSES
 from .converters.rope3d import CLASSES as ROPE3D_CLASSES
+from .sample_cache import SampleCache
 
 __all__ = ['RoadsideMono3DDataset', 'DairV2XIDataset', 'Rope3DDataset']
 
@@ -219,7 +219,6 @@ class RoadsideMono3DDataset(Det3DDataset):
                 f'{type(self).__name__}: cannot prepare {self._where(info)} '
                 f'(image {info.get("img_path")}): {_image_problem(info.get("img_path"), err)}'
             ) from err
-
 
     def _prepare_with(self, pipeline, index: int):
         """``Det3DDataset.prepare_data`` with another pipeline (the sample cache's)."""
