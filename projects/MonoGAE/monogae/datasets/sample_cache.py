@@ -34,6 +34,7 @@ from typing import Callable, Dict, Hashable, Tuple
 
 import numpy as np
 import torch
+from mmengine.dataset import Compose
 
 __all__ = ['SampleCache', 'DETERMINISTIC_TRANSFORMS']
 
@@ -111,7 +112,7 @@ class SampleCache:
                 forced.flip_ratio_bev_horizontal = forced.prob
                 steps = list(transforms)
                 steps[flips[0]] = forced
-                self._pipelines[flipped] = _Chain(steps)
+                self._pipelines[flipped] = Compose(steps)
         self._transforms = transforms
         self._store: Dict[Tuple[Hashable, bool], object] = {}
         self._signature = self.signature()
@@ -168,17 +169,3 @@ class SampleCache:
             with seeded_rng(0):  # the forced pipeline draws nothing that matters
                 self._store[entry] = prepare(self._pipelines[flipped])
         return copy.deepcopy(self._store[entry])
-
-
-class _Chain:
-    """The transforms of a pipeline in order (mmengine's ``Compose``: ``None`` stops)."""
-
-    def __init__(self, transforms) -> None:
-        self.transforms = list(transforms)
-
-    def __call__(self, data):
-        for t in self.transforms:
-            data = t(data)
-            if data is None:
-                return None
-        return data
