@@ -17,7 +17,8 @@ from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze, candid
                                                match_frames,
                                                oracle_annos, prediction_record,
                                                prepare_annos, protocol_from_metric,
-                                               matched_only_annos, ranking_annos)
+                                               matched_only_annos, ranking_annos,
+                                               auroc, true_positive_breakdown)
 from monogae.evaluation.info_io import project_boxes_2d
 from monogae.evaluation.metrics import RoadsideKittiMetric
 from test_eval_info_io import (CLASSES, K, IMG, gt_as_predictions,
@@ -339,6 +340,78 @@ def test_ranking_oracle_and_true_positives(tmp_path):
     text = format_oracle_table(res)
     assert 'ranking by 3D IoU' in text and 'above the threshold' in text
     assert 'unmatched removed' in text
+    # the breakdown: the exact half are in the first depth-error bin, all of them count
+    br = res['oracle']['true_positive_breakdown']
+    for cls in CLASSES:
+        first = br[cls]['by_depth_error'][0]
+        assert first['iou_ok'] == tp[cls]['iou_ok'] == first['n']
+        assert br[cls]['auroc']['score'] == 0.0  # the far half scored higher
+        assert br[cls]['auroc']['depth_error'] == 1.0
+    assert 'What a matched prediction needs to count' in text
+
+
+def test_box_edge_errors_per_bin():
+    """The 2D boxes' edge errors: median absolute error of each edge and the bottom
+    edge's signed bias, per distance bin, from predictions whose 2D boxes are the GT's
+    moved by known offsets."""
+    gt, dt, gt3, p3, dz = _stats_case()
+    off = np.array([[1.0, -2.0, 3.0, -4.0], [2.0, 0.5, -1.0, 1.5], [0.0, 0.0, 0.0, 0.0],
+                    [-3.0, 1.0, 1.0, 2.5]])
+    dt['bbox'] = dt['bbox'].copy()
+    dt['bbox'][:4] = gt['bbox'][[0, 1, 3, 4]] + off  # the matches are unchanged
+    res = analyze([gt], [dt], [K], CLASSES, oracle=False)
+    car = res['errors']['Car']
+    for b, o in zip(('0-30', '30-60', '60-90', '>90'), off):
+        e = car[b]['box2d_edge_abs_median_px']
+        assert [e[k] for k in ('left', 'top', 'right', 'bottom')] == pytest.approx(
+            np.abs(o).tolist())
+        assert car[b]['box2d_bottom_bias_median_px'] == pytest.approx(o[3])
+    assert car['all']['box2d_bottom_bias_median_px'] == pytest.approx(
+        np.median(off[:, 3]))
+    assert car['all']['box2d_edge_abs_median_px']['left'] == pytest.approx(1.5)
+    assert res['errors']['Pedestrian']['all']['box2d_edge_abs_median_px']['left'] is None
+    text = format_error_tables(res)
+    assert '2D box edges' in text and 'bottom bias' in text
+
+
+def test_auroc():
+    assert auroc(np.array([0.9, 0.1, 0.5]), np.array([True, False, True])) == 1.0
+    assert auroc(np.array([0.1, 0.9]), np.array([True, False])) == 0.0
+    assert auroc(np.array([0.3, 0.3]), np.array([True, False])) == 0.5  # a tie: half
+    # 2 positives, 2 negatives: pairs (0.8>0.6, 0.8>0.2, 0.4<0.6, 0.4>0.2) -> 3 of 4
+    assert auroc(np.array([0.8, 0.4, 0.6, 0.2]),
+                 np.array([True, True, False, False])) == pytest.approx(0.75)
+    assert auroc(np.array([0.5, 0.6]), np.array([True, True])) is None
+    assert auroc(np.zeros(0), np.zeros(0, bool)) is None
+    with pytest.raises(ValueError, match='non-finite'):
+        auroc(np.array([np.nan, 0.5]), np.array([True, False]))
+
+
+def test_true_positive_breakdown_by_depth_error():
+    """Exact boxes moved along z by 0.1, 0.5 and 2.0 m (car: width 1.8 m along z at
+    ry = 0): 3D IoU 0.89, 0.57 and 0, in the depth-error bins 0-0.3, 0.3-0.6 and 1.5-3;
+    the farthest scored highest, so the score sorts them backwards (AUROC 0) and the
+    true depth error exactly (1)."""
+    l, h, w = 4.0, 1.5, 1.8
+    gt3 = np.array([[x, 5.0, 40.0, l, h, w, 0.0] for x in (-12.0, 0.0, 12.0)])
+    p3 = gt3.copy()
+    p3[:, 2] += [0.1, 0.5, 2.0]
+    gt = annos(['Car'] * 3, boxes3d=gt3)
+    dt = annos(['Car'] * 3, boxes3d=p3, score=[0.2, 0.3, 0.9])
+    matches = match_frames([gt], [dt], CLASSES)
+    assert matches[0].tolist() == [0, 1, 2]
+    br = true_positive_breakdown([gt], [dt], matches, CLASSES,
+                                 dict(Car=0.5, Pedestrian=0.25, Cyclist=0.25))
+    rows = br['Car']['by_depth_error']
+    assert [(r['lo'], r['hi']) for r in rows][-1] == (3.0, None)
+    assert [r['n'] for r in rows] == [1, 1, 0, 0, 1, 0]
+    assert [r['iou_ok'] for r in rows] == [1, 1, 0, 0, 0, 0]
+    assert [r['fraction'] for r in rows] == [1.0, 1.0, None, None, 0.0, None]
+    assert br['Car']['auroc'] == dict(score=0.0, depth_error=1.0)
+    assert br['Pedestrian']['auroc'] == dict(score=None, depth_error=None)
+    # at a 3D IoU threshold of 0.7 only the 0.1-m box counts
+    br7 = true_positive_breakdown([gt], [dt], matches, ['Car'], dict(Car=0.7))
+    assert [r['iou_ok'] for r in br7['Car']['by_depth_error']] == [1, 0, 0, 0, 0, 0]
 
 
 def test_unmatched_removed_oracle(tmp_path):

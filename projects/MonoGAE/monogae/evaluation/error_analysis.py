@@ -17,7 +17,8 @@ model; ``tools/analyze_errors.py`` runs a checkpoint and calls :func:`analyze`.
    median and the fraction above 30 deg, the projected-centre error (pixels of the
    original image) and, for every depth candidate the model reports (fields
    ``depth_*`` of ``pred_instances_3d`` except ``depth_log_var``, e.g.
-   ``depth_direct``, ``depth_ground``), that candidate's depth errors.
+   ``depth_direct``, ``depth_ground``), that candidate's depth errors; and the error of
+   each edge of the 2D box (the bottom edge is the image cue of a ground contact).
 3. **Oracle table** (MonoDLE's error analysis, :func:`oracle_ap`): AP3D (and APBEV)
    |R40 at the protocol's level (KITTI moderate) with the project's KITTI AP code, when
    the matched predictions take the ground truth's depth, projected centre, size,
@@ -37,6 +38,9 @@ model; ``tools/analyze_errors.py`` runs a checkpoint and calls :func:`analyze`.
    their ranking alone.  The row ``unmatched removed`` (:func:`matched_only_annos`)
    is the AP without the predictions that match no GT (2D IoU < 0.5 with every GT of
    their class, or a duplicate of a matched one): what the false positives cost.
+   :func:`true_positive_breakdown` says what a matched prediction needs to count: the
+   share reaching the 3D IoU threshold per bin of its depth error, and how well its
+   score sorts the ones that do (AUROC), beside the oracle that knows the depth error.
 """
 from __future__ import annotations
 
@@ -57,7 +61,8 @@ __all__ = [
     'prediction_record', 'prepare_annos', 'depth_candidate_names', 'match_frame',
     'match_frames', 'error_table', 'error_statistics', 'oracle_annos', 'oracle_ap',
     'candidate_annos', 'candidate_ap', 'matched_ious', 'ranking_annos',
-    'matched_only_annos', 'true_positives',
+    'matched_only_annos', 'true_positives', 'true_positive_breakdown', 'auroc',
+    'DEPTH_ERROR_BINS', 'BOX_EDGES',
     'analyze', 'format_error_tables', 'format_oracle_table', 'bin_label', 'json_safe'
 ]
 
@@ -73,6 +78,11 @@ ORACLE_ROWS: Dict[str, Tuple[str, ...]] = {
     'all': ('depth', 'center', 'size', 'heading'),
 }
 _FIELDS = ('depth', 'center', 'size', 'heading')
+BOX_EDGES = ('left', 'top', 'right', 'bottom')
+# bins of the absolute depth error of a matched prediction (m), for the share of them
+# that reach the 3D IoU threshold (:func:`true_positive_breakdown`)
+DEPTH_ERROR_BINS: Tuple[Tuple[float, float], ...] = (
+    (0.0, 0.3), (0.3, 0.6), (0.6, 1.0), (1.0, 1.5), (1.5, 3.0), (3.0, math.inf))
 DEFAULT_IOU = dict(Car=0.5, Pedestrian=0.25, Cyclist=0.25)
 
 
@@ -355,7 +365,8 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
     ``dt_index`` (-1 unmatched), ``matched``, ``counted`` (valid at ``stats_level``),
     ``distance``, ``gt_depth``/``pred_depth`` (z of the gravity centre), ``gt_dims``/
     ``pred_dims`` (K, 3) ``(l, h, w)``, ``gt_ry``/``pred_ry``, ``gt_uv``/``pred_uv``
-    (K, 2) projected gravity centres; ``candidates`` ``{name: (K,)}`` (NaN where
+    (K, 2) projected gravity centres, ``gt_bbox``/``pred_bbox`` (K, 4) 2D boxes
+    ``(x1, y1, x2, y2)`` (original pixels); ``candidates`` ``{name: (K,)}`` (NaN where
     unmatched or absent); prediction values are NaN for unmatched GT.  ``unmatched_pred``
     holds ``cls`` and ``distance`` (their own) of the unmatched predictions of the
     evaluated classes.
@@ -365,7 +376,7 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
     rows: Dict[str, list] = {k: [] for k in (
         'cls', 'frame', 'gt_index', 'dt_index', 'matched', 'counted', 'distance',
         'gt_depth', 'pred_depth', 'gt_dims', 'pred_dims', 'gt_ry', 'pred_ry', 'gt_uv',
-        'pred_uv', 'score')}
+        'pred_uv', 'score', 'gt_bbox', 'pred_bbox')}
     cand_rows: Dict[str, list] = {k: [] for k in cand_names}
     fp_cls, fp_dist = [], []
     for i, (g, d, m) in enumerate(zip(gts, dts, matches)):
@@ -412,6 +423,8 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
         d_dim = np.asarray(d['dimensions'], np.float64).reshape(-1, 3)
         d_ry = np.asarray(d['rotation_y'], np.float64).reshape(-1)
         d_score = np.asarray(d['score'], np.float64).reshape(-1)
+        g_box = np.asarray(g['bbox'], np.float64).reshape(-1, 4)
+        d_box = np.asarray(d['bbox'], np.float64).reshape(-1, 4)
         dist = _distance(g)
         for r, j in enumerate(gi):
             k = dt_of_gt[j]
@@ -432,6 +445,8 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
             rows['pred_ry'].append(d_ry[k] if hit else np.nan)
             rows['pred_uv'].append(d_uv[k] if hit else np.full(2, np.nan))
             rows['score'].append(d_score[k] if hit else np.nan)
+            rows['gt_bbox'].append(g_box[j])
+            rows['pred_bbox'].append(d_box[k] if hit else np.full(4, np.nan))
             for name in cand_names:
                 v = np.asarray(d[name], np.float64).reshape(-1) if name in d else None
                 cand_rows[name].append(v[k] if hit and v is not None else np.nan)
@@ -453,6 +468,8 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
         gt_uv=np.array(rows['gt_uv'], dtype=np.float64).reshape(n, 2),
         pred_uv=np.array(rows['pred_uv'], dtype=np.float64).reshape(n, 2),
         score=np.array(rows['score'], dtype=np.float64),
+        gt_bbox=np.array(rows['gt_bbox'], dtype=np.float64).reshape(n, 4),
+        pred_bbox=np.array(rows['pred_bbox'], dtype=np.float64).reshape(n, 4),
         candidates={k: np.array(v, dtype=np.float64) for k, v in cand_rows.items()},
         unmatched_pred=dict(cls=np.array(fp_cls, dtype=str) if fp_cls else
                             np.array([], dtype='<U1'),
@@ -523,6 +540,12 @@ def _cell_stats(t: dict, sel: np.ndarray, n_unmatched_pred: int,
     out['center_v_bias_median_px'] = _median(duv[:, 1]) if n_m else None
     # a bias of u points at the horizontal pixel convention (flips, resizes)
     out['center_u_bias_median_px'] = _median(duv[:, 0]) if n_m else None
+    # the 2D box's edges (original pixels): the bottom edge is where an object meets
+    # the ground, the image cue of its ground-plane depth
+    dbox = t['pred_bbox'][m] - t['gt_bbox'][m]
+    out['box2d_edge_abs_median_px'] = dict(zip(BOX_EDGES, (
+        _median(np.abs(dbox[:, k])) for k in range(4))))
+    out['box2d_bottom_bias_median_px'] = _median(dbox[:, 3]) if n_m else None
     out['size_bias_median_m'] = dict(zip(('l', 'h', 'w'), (
         _median(dim_err[:, k]) for k in range(3))))
     out['candidates'] = {k: _depth_stats(v[m], t['gt_depth'][m])
@@ -542,7 +565,10 @@ def error_statistics(table: Mapping, classes: Sequence[str],
     ``center_median_px`` (image distance), ``center_u_median_px`` /
     ``center_v_median_px`` (absolute error along u / v), ``center_v_bias_median_px`` /
     ``center_u_bias_median_px`` (median of pred - GT along v / u),
-    ``size_bias_median_m`` ``{l, h, w}`` (median of pred - GT) and ``candidates``
+    ``size_bias_median_m`` ``{l, h, w}`` (median of pred - GT),
+    ``box2d_edge_abs_median_px`` ``{left, top, right, bottom}`` (absolute error of
+    each edge of the 2D box, original pixels), ``box2d_bottom_bias_median_px``
+    (median of pred - GT of the bottom edge) and ``candidates``
     ``{name: {n, abs_median_m, rel_median_pct, bias_median_m}}``; medians are None
     without matched objects."""
     out = {}
@@ -717,6 +743,73 @@ def true_positives(gts: Sequence[Mapping], dts: Sequence[Mapping],
     return out
 
 
+def auroc(scores: np.ndarray, positive: np.ndarray) -> Optional[float]:
+    """Area under the ROC curve of ``scores`` (N,) for the boolean labels ``positive``
+    (N,): the probability that a random positive scores above a random negative (ties
+    count half; Mann-Whitney U with average ranks).  None without positives or
+    negatives."""
+    from scipy.stats import rankdata
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    positive = np.asarray(positive, bool).reshape(-1)
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if not n_pos or not n_neg:
+        return None
+    if not np.all(np.isfinite(scores)):
+        raise ValueError('auroc: non-finite scores')
+    ranks = rankdata(scores)
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def true_positive_breakdown(gts: Sequence[Mapping], dts: Sequence[Mapping],
+                            matches: Sequence[np.ndarray], classes: Sequence[str],
+                            iou_3d: Mapping[str, float],
+                            ious: Optional[Sequence[Tuple[np.ndarray, np.ndarray]]] = None,
+                            depth_error_bins: Sequence[Tuple[float, float]] =
+                            DEPTH_ERROR_BINS) -> Dict[str, dict]:
+    """What a matched prediction needs to count, per class: ``{cls: {'by_depth_error':
+    [{'lo', 'hi', 'n', 'iou_ok', 'fraction'}, ...], 'auroc': {'score',
+    'depth_error'}}}``.
+
+    ``by_depth_error``: the matched predictions (every GT of the class, as
+    :func:`true_positives`) binned by their absolute depth error ``|z_pred - z_gt|``
+    (m, ``depth_error_bins``; ``hi`` None for the open bin) and the share of each bin
+    whose 3D IoU with its GT reaches ``iou_3d[cls]``.  ``auroc``: how well the
+    prediction's score sorts those that reach it above the others (:func:`auroc`;
+    0.5 = no better than chance), beside the same for the oracle ``-|dz|`` (what a
+    confidence that knew the depth error would give).  ``ious`` as in
+    :func:`ranking_annos`."""
+    ious = matched_ious(gts, dts, matches) if ious is None else ious
+    acc = {c: dict(dz=[], ok=[], score=[]) for c in classes}
+    for g, d, m, (k, iou) in zip(gts, dts, matches, ious):
+        if not len(k):
+            continue
+        m = np.asarray(m, dtype=np.int64).reshape(-1)
+        names = np.char.lower(np.asarray(d['name'], dtype=str).reshape(-1))[k]
+        dz = (np.asarray(d['location'], np.float64).reshape(-1, 3)[k, 2] -
+              np.asarray(g['location'], np.float64).reshape(-1, 3)[m[k], 2])
+        score = np.asarray(d['score'], np.float64).reshape(-1)[k]
+        for c in classes:
+            sel = names == c.lower()
+            acc[c]['dz'].append(np.abs(dz[sel]))
+            acc[c]['ok'].append(iou[sel] >= iou_3d[c] - 1e-9)
+            acc[c]['score'].append(score[sel])
+    out = {}
+    for c in classes:
+        dz = np.concatenate(acc[c]['dz']) if acc[c]['dz'] else np.zeros(0)
+        ok = np.concatenate(acc[c]['ok']) if acc[c]['ok'] else np.zeros(0, bool)
+        score = np.concatenate(acc[c]['score']) if acc[c]['score'] else np.zeros(0)
+        rows = []
+        for lo, hi in depth_error_bins:
+            sel = (dz >= lo) & (dz < hi)
+            n = int(sel.sum())
+            rows.append(dict(lo=float(lo), hi=None if math.isinf(hi) else float(hi), n=n,
+                             iou_ok=int(ok[sel].sum()),
+                             fraction=float(ok[sel].mean()) if n else None))
+        out[c] = dict(by_depth_error=rows,
+                      auroc=dict(score=auroc(score, ok), depth_error=auroc(-dz, ok)))
+    return out
+
+
 def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
               matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
               classes: Sequence[str], protocol: AnalysisProtocol,
@@ -726,8 +819,9 @@ def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
     ``protocol.level``, the protocol's IoU thresholds; ``evaluate_kitti``, the code of
     ``RoadsideKittiMetric``) for each oracle row (:data:`ORACLE_ROWS`); with
     ``ranking`` also the rows ``'ranking'`` (:func:`ranking_annos`) and
-    ``'matched_only'`` (:func:`matched_only_annos`) and ``true_positives``
-    (:func:`true_positives`)."""
+    ``'matched_only'`` (:func:`matched_only_annos`), ``true_positives``
+    (:func:`true_positives`) and ``true_positive_breakdown``
+    (:func:`true_positive_breakdown`)."""
     iou = _first_setting(protocol.iou_thresholds, classes)
     mo = parse_iou_settings(iou, classes)[0]  # (3, C): bbox, bev, 3d
     out = {}
@@ -744,6 +838,8 @@ def oracle_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
         out['matched_only'] = _ap_per_class(gts, matched_only_annos(dts, matches),
                                             classes, protocol)
         res['true_positives'] = true_positives(gts, dts, matches, classes, iou_3d, ious)
+        res['true_positive_breakdown'] = true_positive_breakdown(
+            gts, dts, matches, classes, iou_3d, ious)
     return res
 
 
@@ -914,6 +1010,20 @@ def format_error_tables(res: Mapping) -> str:
                          f'{_f(s["center_median_px"], ".1f", 8)}'
                          f'{_f(s.get("center_u_median_px"), ".1f", 6)}'
                          f'{_f(s.get("center_v_median_px"), ".1f", 6)}')
+    if any('box2d_edge_abs_median_px' in res['errors'][c][lab] for c in classes
+           for lab in labels):
+        lines += ['', '2D box edges (median absolute error of each edge, original pixels; '
+                  'bottom bias: median of pred - GT of the bottom edge)']
+        head = (f'{"Class":<{cw}}{"Dist":>7}{"match":>6}' +
+                ''.join(f'{e:>8}' for e in BOX_EDGES) + f'{"bottom bias":>13}')
+        lines += [head, '-' * len(head)]
+        for cls in classes:
+            for lab in labels:
+                s = res['errors'][cls][lab]
+                edges = s.get('box2d_edge_abs_median_px') or {}
+                lines.append(f'{cls:<{cw}}{lab:>7}{s["n_matched"]:6d}' +
+                             ''.join(_f(edges.get(e), '.2f', 8) for e in BOX_EDGES) +
+                             _f(s.get('box2d_bottom_bias_median_px'), '+.2f', 13))
     cands = res.get('depth_candidates') or []
     if cands:
         lines += ['', 'Depth candidates (|dz| m / |dz| % / bias m of each candidate, '
@@ -975,6 +1085,9 @@ def format_oracle_table(res: Mapping) -> str:
             f'{c} {tp[c]["iou_ok"]} of {tp[c]["matched"]}' +
             (f' ({100 * tp[c]["fraction"]:.1f} %)' if tp[c]['fraction'] is not None
              else '') for c in classes))
+    br = o.get('true_positive_breakdown')
+    if br:
+        lines += _format_breakdown(br, classes)
     if res.get('candidate_ap'):
         lines += ['-' * len(head),
                   'Without GT: every prediction takes one depth candidate as its depth']
@@ -984,3 +1097,27 @@ def format_oracle_table(res: Mapping) -> str:
                          ''.join(_f(per[c]['AP3D'], '.2f', cw) for c in classes) + '  ' +
                          ''.join(_f(per[c]['APBEV'], '.2f', cw) for c in classes))
     return '\n'.join(lines) + '\n'
+
+
+def _format_breakdown(br: Mapping, classes: Sequence[str]) -> List[str]:
+    """Lines of the :func:`true_positive_breakdown` table (one row per class)."""
+    bins = br[classes[0]]['by_depth_error']
+    labels = [bin_label(b['lo'], math.inf if b['hi'] is None else b['hi']) for b in bins]
+    cw = max([10] + [len(c) + 1 for c in classes])
+    width = 14
+    lines = ['What a matched prediction needs to count: the share of the matched '
+             'predictions whose 3D IoU reaches the threshold, by their depth error '
+             '|dz| (m; count in brackets); AUROC: how well the score, and the true '
+             '|dz| (oracle), sort those that reach it above the others (0.5: chance)']
+    head = f'{"|dz| m":<{cw}}' + ''.join(f'{lab:>{width}}' for lab in labels) + \
+        f'{"AUROC score":>13}{"AUROC |dz|":>12}'
+    lines += [head, '-' * len(head)]
+    for c in classes:
+        cells = ''
+        for b in br[c]['by_depth_error']:
+            cell = '-' if b['fraction'] is None else f'{100 * b["fraction"]:.0f}% ({b["n"]})'
+            cells += f'{cell:>{width}}'
+        a = br[c]['auroc']
+        lines.append(f'{c:<{cw}}{cells}{_f(a["score"], ".3f", 13)}'
+                     f'{_f(a["depth_error"], ".3f", 12)}')
+    return lines
