@@ -203,6 +203,24 @@ def test_train_seed_changes_the_training_seed_only(tmp_path, monkeypatch):
         assert cmd[cmd.index('--seed') + 1] == want
 
 
+def test_resume_continues_the_training_stage(tmp_path, monkeypatch):
+    """--resume: tools/train.py --resume (the newest checkpoint of WORK_DIR/train),
+    before the config overrides; not passed by default."""
+    import pytest
+    demo, src, calls = _intercepted_demo(tmp_path, monkeypatch)
+    base = ['--work-dir', str(tmp_path / 'wd'), '--data-from', str(src)]
+    for extra, want in (([], False), (['--resume'], True)):
+        calls.clear()
+        with pytest.raises(_Stop):
+            demo.main(base + extra)
+        (name, cmd, _), = calls
+        assert name == 'train'
+        assert ('--resume' in cmd) is want
+        if want:
+            assert cmd.index('--resume') < cmd.index('--cfg-options')
+            assert cmd[cmd.index('--work-dir') + 1] == str(tmp_path / 'wd' / 'train')
+
+
 def test_loader_workers_of_the_training_stage(tmp_path, monkeypatch):
     """--loader-workers: the training data loader's worker processes (default: the
     config's, 0 for the main job's, no option passed; with 0 no persistent workers, with

@@ -78,6 +78,14 @@ def parse_args(argv=None):
                         'synchronisation over gloo costs more than the second process '
                         'gains (measured with tools/benchmark_procs.py: x0.88; x1.24 '
                         'with per-process BatchNorm, which learns worse)')
+    p.add_argument('--resume', action='store_true',
+                   help='continue the training stage of WORK_DIR from the newest checkpoint '
+                        'in WORK_DIR/train (tools/train.py --resume: optimizer, schedule '
+                        'and iteration restored, mid-epoch too), e.g. a long run stopped '
+                        'with its session; give the other options of the first run '
+                        'again. Without a checkpoint there, training starts afresh. Save '
+                        'checkpoints during a long run with --cfg-options '
+                        'default_hooks.checkpoint.interval=5 (the default: at the end)')
     p.add_argument('--cfg-options', nargs='+', default=[],
                    help='extra config overrides (key=value) for training and evaluation')
     return p.parse_args(argv)
@@ -396,8 +404,11 @@ def main(argv=None):
     if procs > 1:  # the batch of the config is the total: each process takes its share
         opts.append(f'train_dataloader.batch_size={batch // procs}')
     settings['procs'] = procs
+    settings['resume'] = bool(args.resume)
     cmd, env = train_command(py, procs, [args.config, '--work-dir', train_dir,
-                                         '--seed', str(train_seed), '--cfg-options'] + opts)
+                                         '--seed', str(train_seed)] +
+                             (['--resume'] if args.resume else []) +
+                             ['--cfg-options'] + opts)
     st.run('train', cmd, env=env)
     iters_per_epoch = -(-v['frames'] // batch)  # drop_last is off
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
