@@ -18,7 +18,8 @@ from monogae.evaluation.error_analysis import (AnalysisProtocol, analyze, candid
                                                oracle_annos, prediction_record,
                                                prepare_annos, protocol_from_metric,
                                                matched_only_annos, ranking_annos,
-                                               auroc, true_positive_breakdown)
+                                               auroc, true_positive_breakdown,
+                                               ground_depth_sensitivity)
 from monogae.evaluation.info_io import project_boxes_2d
 from monogae.evaluation.metrics import RoadsideKittiMetric
 from test_eval_info_io import (CLASSES, K, IMG, gt_as_predictions,
@@ -374,6 +375,60 @@ def test_box_edge_errors_per_bin():
     assert '2D box edges' in text and 'bottom bias' in text
 
 
+def test_ground_depth_sensitivity_of_a_level_camera():
+    """Level camera at height H over flat ground (plane (0, -1, 0, H)): the gravity
+    centres lie at H - h / 2 below it, z = f (H - h / 2) / (v - cy), so dz/dv =
+    -z^2 / (f (H - h / 2)) and dz/dh = -z / (2 (H - h / 2)); a tilted plane gives the
+    same depth as its own ray intersection; a ray above the horizon gives NaN."""
+    H, h = 6.0, 1.5
+    f, cy = K[1, 1], K[1, 2]
+    zs = np.array([20.0, 45.0, 90.0])
+    uv = np.stack([np.full(3, K[0, 2]), cy + f * (H - h / 2) / zs], 1)
+    z, dz_dv, dz_dh = ground_depth_sensitivity(uv, np.full(3, h), K,
+                                               np.array([0.0, -1.0, 0.0, H]))
+    np.testing.assert_allclose(z, zs, rtol=1e-9)
+    np.testing.assert_allclose(dz_dv, -zs ** 2 / (f * (H - h / 2)), rtol=2e-3)
+    np.testing.assert_allclose(dz_dh, -zs / (2 * (H - h / 2)), rtol=1e-6)
+    # an unnormalised plane is the same plane
+    z2, _, _ = ground_depth_sensitivity(uv, np.full(3, h), K,
+                                        np.array([0.0, -2.0, 0.0, 2 * H]))
+    np.testing.assert_allclose(z2, zs, rtol=1e-9)
+    z3, dv3, _ = ground_depth_sensitivity(np.array([[K[0, 2], cy - 10.0]]), np.array([h]),
+                                          K, np.array([0.0, -1.0, 0.0, H]))
+    assert np.isnan(z3[0]) and np.isnan(dv3[0])
+
+
+def test_depth_budget_splits_the_ground_depth_error():
+    """Predictions at the true gravity centres (no v error) with heights 0.1 m too large
+    and a ground candidate that is off by the height's part plus 0.2 m: the budget
+    gives v = 0, h = |dz/dh| 0.1, rest = 0.2, calib = 0 (flat ground); without planes
+    there is no budget."""
+    H, (l, h, w) = 5.0, (4.0, 1.5, 1.8)
+    zs = np.array([20.0, 45.0, 75.0])
+    gt3 = np.array([[0.0, H, z, l, h, w, 0.3] for z in zs])
+    p3 = gt3.copy()
+    p3[:, 4] += 0.1
+    p3[:, 1] += 0.05  # the gravity centre stays where it was
+    dz_dh = -zs / (2 * (H - h / 2))
+    gt = annos(['Car'] * 3, boxes3d=gt3)
+    dt = annos(['Car'] * 3, bbox=gt['bbox'], boxes3d=p3, score=[0.9, 0.8, 0.7],
+               depth_ground=zs + dz_dh * 0.1 + 0.2)
+    plane = np.array([0.0, -1.0, 0.0, H])
+    res = analyze([gt], [dt], [K], CLASSES, oracle=False, planes=[plane])
+    for lab, z, s in zip(('0-30', '30-60', '60-90'), zs, dz_dh):
+        b = res['errors']['Car'][lab]['depth_budget']
+        assert b['n'] == 1
+        assert b['v_part_m'] == pytest.approx(0.0, abs=1e-6)
+        assert b['h_part_m'] == pytest.approx(abs(s) * 0.1, rel=1e-4)
+        assert b['ground_m'] == pytest.approx(abs(s * 0.1 + 0.2), rel=1e-6)
+        assert b['ground_rest_m'] == pytest.approx(0.2, abs=1e-4)
+        assert b['plane_m'] == pytest.approx(0.0, abs=1e-6)
+    assert 'Depth error budget' in format_error_tables(res)
+    bare = analyze([gt], [dt], [K], CLASSES, oracle=False)
+    assert bare['errors']['Car']['all']['depth_budget']['n'] == 0
+    assert 'Depth error budget' not in format_error_tables(bare)
+
+
 def test_auroc():
     assert auroc(np.array([0.9, 0.1, 0.5]), np.array([True, False, True])) == 1.0
     assert auroc(np.array([0.1, 0.9]), np.array([True, False])) == 0.0
@@ -516,6 +571,10 @@ def test_cli_end_to_end(tiny_run, capsys):
     n_pred = sum(res['errors'][c]['all']['n_unmatched_pred'] +
                  res['errors'][c]['all']['n_matched'] for c in CLASSES)
     assert n_pred > 0  # the random model's predictions arrived
+    # the planes of the info files reach the budget; the breakdown is in the JSON
+    assert set(res['errors']['Car']['all']['depth_budget']) >= {'n', 'v_part_m',
+                                                                'h_part_m', 'plane_m'}
+    assert set(res['oracle']['true_positive_breakdown']) == set(CLASSES)
     text = capsys.readouterr().out
     assert 'Oracle (MonoDLE)' in text and 'Detection and depth' in text
 

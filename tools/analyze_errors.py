@@ -16,11 +16,16 @@ score) and prints
   unmatched GT, recall, unmatched predictions, depth error (median |dz| m and %,
   median signed error), size errors, heading error (plain and modulo 180 deg: median
   and fraction > 30 deg), projected-centre error (px) and each depth candidate's
-  errors (``pred_instances_3d`` fields ``depth_*`` except ``depth_log_var``);
+  errors (``pred_instances_3d`` fields ``depth_*`` except ``depth_log_var``), the 2D
+  boxes' edge errors (px) and the depth error budget of the ground-plane depth (the
+  parts that the centre's v error and the height error explain, linearised with each
+  frame's calibrated plane ``denorm``);
 * the oracle table: AP3D / APBEV |R40 moderate when the matched predictions take the
   GT's depth, projected centre, size, heading, and all of them; below it, without any
   GT, the AP when every prediction takes one of its depth candidates as its depth
-  (which candidate the fused depth should follow).
+  (which candidate the fused depth should follow); and what a matched prediction
+  needs to count (the share above the 3D IoU threshold by depth error, the AUROC of
+  the score).
 
 ``--json`` writes the same (layout: :func:`monogae.evaluation.error_analysis.analyze`,
 plus ``config``, ``checkpoint``, ``ann_file``).  The analysis itself is
@@ -192,7 +197,8 @@ def run(args):
     ds_classes = list((getattr(dataloader.dataset, 'metainfo', None) or {}).get(
         'classes', []) or []) or None
     inp = prepare_annos(records, metric.ann_file, protocol, ds_classes)
-    res = analyze(inp.gts, inp.dts, inp.cam2imgs, inp.classes, protocol, inp.names)
+    res = analyze(inp.gts, inp.dts, inp.cam2imgs, inp.classes, protocol, inp.names,
+                  planes=inp.planes)
     res.update(config=args.config, checkpoint=args.checkpoint, ann_file=metric.ann_file)
     return print_and_save([format_error_tables(res), format_oracle_table(res)], res,
                           args.json)

@@ -63,7 +63,8 @@ __all__ = [
     'candidate_annos', 'candidate_ap', 'matched_ious', 'ranking_annos',
     'matched_only_annos', 'true_positives', 'true_positive_breakdown', 'auroc',
     'DEPTH_ERROR_BINS', 'BOX_EDGES',
-    'analyze', 'format_error_tables', 'format_oracle_table', 'bin_label', 'json_safe'
+    'analyze', 'ground_depth_sensitivity', 'format_error_tables', 'format_oracle_table',
+    'bin_label', 'json_safe'
 ]
 
 DISTANCE_BINS: Tuple[Tuple[float, float], ...] = ((0.0, 30.0), (30.0, 60.0),
@@ -234,6 +235,7 @@ class AnalysisInput:
     cam2imgs: List[Optional[np.ndarray]]
     names: List[str]
     classes: List[str]
+    planes: Optional[List[Optional[np.ndarray]]] = None  # calibrated planes (denorm)
 
 
 def prepare_annos(records: Sequence[Mapping], ann_file: str,
@@ -243,7 +245,7 @@ def prepare_annos(records: Sequence[Mapping], ann_file: str,
     after the protocol (as ``RoadsideKittiMetric`` collects them)."""
     meta_classes, frames = load_info_frames(ann_file)
     ds_classes = list(dataset_classes) if dataset_classes else meta_classes
-    gts, dts, cams, names = [], [], [], []
+    gts, dts, cams, names, planes = [], [], [], [], []
     seen = set()
     for r in records:
         idx = r['sample_idx']
@@ -263,13 +265,14 @@ def prepare_annos(records: Sequence[Mapping], ann_file: str,
         gts.append(info.annos)
         dts.append(dt)
         cams.append(info.cam2img)
+        planes.append(info.denorm)
         names.append(where)
     fxs = [c[0, 0] if c is not None else None for c in cams]
     gts, dts, _ = apply_protocol(gts, dts, protocol.class_merge, protocol.drop_unmapped_gt,
                                  protocol.roi, fxs, protocol.max_distance, names)
     classes = list(protocol.classes) if protocol.classes else (
         list(protocol.class_merge) if protocol.class_merge else ds_classes)
-    return AnalysisInput(gts, dts, cams, names, classes)
+    return AnalysisInput(gts, dts, cams, names, classes, planes)
 
 
 # --------------------------------------------------------------------------- matching
@@ -354,11 +357,43 @@ def _distance(annos: Mapping) -> np.ndarray:
     return np.hypot(loc[:, 0], loc[:, 2])
 
 
+def ground_depth_sensitivity(uv: np.ndarray, height: np.ndarray, cam2img: np.ndarray,
+                             plane: np.ndarray, dv: float = 0.5, dh: float = 0.05
+                             ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How a ground-plane depth moves with the centre's v and the object's height.
+
+    The ground-plane depth of an object (as :meth:`MonoGAEHead.ground_depth`) is the z
+    where the ray of its projected gravity centre ``uv`` (N, 2, original pixels) meets
+    ``plane`` ``(a, b, c, d)`` (camera frame, normal up) raised by ``-n_y h / 2``.
+    Returns ``(z, dz_dv, dz_dh)``, each (N,): that depth at ``uv`` and ``height`` (N,)
+    (m), and its central differences per pixel of v (``+-dv``) and per metre of height
+    (``+-dh``); NaN where a ray misses the plane.  A centre ``e_v`` px too low moves
+    the depth by about ``dz_dv * e_v`` (``dz_dv < 0`` below the horizon: lower is
+    nearer), a height ``e_h`` m too large by about ``dz_dh * e_h``.
+    """
+    from ..ground import backproject_to_plane, normalize_plane
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    h = np.asarray(height, np.float64).reshape(-1)
+    n = normalize_plane(np.asarray(plane, np.float64).reshape(4))
+
+    def depth(uv_, h_):
+        p = np.broadcast_to(n, (len(h_), 4)).copy()
+        p[:, 3] = p[:, 3] + 0.5 * h_ * p[:, 1]  # n.g + d = -n_y h / 2
+        _, z, _ = backproject_to_plane(uv_, cam2img, p, fill_value=np.nan)
+        return np.asarray(z, np.float64)
+    off = np.array([0.0, dv])
+    z = depth(uv, h)
+    dz_dv = (depth(uv + off, h) - depth(uv - off, h)) / (2 * dv)
+    dz_dh = (depth(uv, h + dh) - depth(uv, h - dh)) / (2 * dh)
+    return z, dz_dv, dz_dh
+
+
 # ------------------------------------------------------------------------ statistics
 def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
                 matches: Sequence[np.ndarray], cam2imgs: Sequence[Optional[np.ndarray]],
                 classes: Sequence[str], stats_level: Optional[DifficultyLevel] = None,
-                names: Optional[Sequence[str]] = None) -> dict:
+                names: Optional[Sequence[str]] = None,
+                planes: Optional[Sequence[Optional[np.ndarray]]] = None) -> dict:
     """One row per GT object of the evaluated classes (and the unmatched predictions).
 
     Returns a dict of arrays over the GT objects: ``cls``, ``frame``, ``gt_index``,
@@ -367,7 +402,11 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
     ``pred_dims`` (K, 3) ``(l, h, w)``, ``gt_ry``/``pred_ry``, ``gt_uv``/``pred_uv``
     (K, 2) projected gravity centres, ``gt_bbox``/``pred_bbox`` (K, 4) 2D boxes
     ``(x1, y1, x2, y2)`` (original pixels); ``candidates`` ``{name: (K,)}`` (NaN where
-    unmatched or absent); prediction values are NaN for unmatched GT.  ``unmatched_pred``
+    unmatched or absent); prediction values are NaN for unmatched GT; with ``planes``
+    (per frame the calibrated plane ``denorm``, or None) ``dz_dv`` / ``dz_dh``
+    (:func:`ground_depth_sensitivity` at the GT's centre and height; NaN without a
+    plane) and ``plane_depth`` (that plane's depth at the true centre and height).
+    ``unmatched_pred``
     holds ``cls`` and ``distance`` (their own) of the unmatched predictions of the
     evaluated classes.
     """
@@ -376,7 +415,7 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
     rows: Dict[str, list] = {k: [] for k in (
         'cls', 'frame', 'gt_index', 'dt_index', 'matched', 'counted', 'distance',
         'gt_depth', 'pred_depth', 'gt_dims', 'pred_dims', 'gt_ry', 'pred_ry', 'gt_uv',
-        'pred_uv', 'score', 'gt_bbox', 'pred_bbox')}
+        'pred_uv', 'score', 'gt_bbox', 'pred_bbox', 'dz_dv', 'dz_dh', 'plane_depth')}
     cand_rows: Dict[str, list] = {k: [] for k in cand_names}
     fp_cls, fp_dist = [], []
     for i, (g, d, m) in enumerate(zip(gts, dts, matches)):
@@ -426,6 +465,11 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
         g_box = np.asarray(g['bbox'], np.float64).reshape(-1, 4)
         d_box = np.asarray(d['bbox'], np.float64).reshape(-1, 4)
         dist = _distance(g)
+        plane = planes[i] if planes is not None else None
+        if plane is not None:
+            sens = ground_depth_sensitivity(g_uv, g_dim[gi, 1], cam, plane)
+        else:
+            sens = tuple(np.full(len(gi), np.nan) for _ in range(3))
         for r, j in enumerate(gi):
             k = dt_of_gt[j]
             hit = k >= 0
@@ -447,6 +491,9 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
             rows['score'].append(d_score[k] if hit else np.nan)
             rows['gt_bbox'].append(g_box[j])
             rows['pred_bbox'].append(d_box[k] if hit else np.full(4, np.nan))
+            rows['plane_depth'].append(sens[0][r])
+            rows['dz_dv'].append(sens[1][r])
+            rows['dz_dh'].append(sens[2][r])
             for name in cand_names:
                 v = np.asarray(d[name], np.float64).reshape(-1) if name in d else None
                 cand_rows[name].append(v[k] if hit and v is not None else np.nan)
@@ -470,6 +517,9 @@ def error_table(gts: Sequence[Mapping], dts: Sequence[Mapping],
         score=np.array(rows['score'], dtype=np.float64),
         gt_bbox=np.array(rows['gt_bbox'], dtype=np.float64).reshape(n, 4),
         pred_bbox=np.array(rows['pred_bbox'], dtype=np.float64).reshape(n, 4),
+        plane_depth=np.array(rows['plane_depth'], dtype=np.float64),
+        dz_dv=np.array(rows['dz_dv'], dtype=np.float64),
+        dz_dh=np.array(rows['dz_dh'], dtype=np.float64),
         candidates={k: np.array(v, dtype=np.float64) for k, v in cand_rows.items()},
         unmatched_pred=dict(cls=np.array(fp_cls, dtype=str) if fp_cls else
                             np.array([], dtype='<U1'),
@@ -550,7 +600,34 @@ def _cell_stats(t: dict, sel: np.ndarray, n_unmatched_pred: int,
         _median(dim_err[:, k]) for k in range(3))))
     out['candidates'] = {k: _depth_stats(v[m], t['gt_depth'][m])
                          for k, v in t['candidates'].items()}
+    out['depth_budget'] = _depth_budget(t, m)
     return out
+
+
+def _depth_budget(t: dict, m: np.ndarray) -> dict:
+    """Where a ground-plane depth's error comes from (matched rows ``m``; medians of
+    absolute values, m): ``v_part_m`` = dz/dv x the centre's v error, ``h_part_m`` =
+    dz/dh x the height error, ``v_h_part_m`` = their sum, ``ground_m`` = the
+    ``depth_ground`` candidate's error and ``ground_rest_m`` = what of it the two
+    parts leave (the plane map, the linearisation), ``plane_m`` = the calibrated
+    plane's own depth error at the true centre and height.  None without planes."""
+    sel = m & np.isfinite(t.get('dz_dv', np.full(len(m), np.nan)))
+    if not sel.any():
+        return dict(n=0, v_part_m=None, h_part_m=None, v_h_part_m=None, ground_m=None,
+                    ground_rest_m=None, plane_m=None)
+    ev = t['pred_uv'][sel, 1] - t['gt_uv'][sel, 1]
+    eh = t['pred_dims'][sel, 1] - t['gt_dims'][sel, 1]
+    pv, ph = t['dz_dv'][sel] * ev, t['dz_dh'][sel] * eh
+    gz = t['gt_depth'][sel]
+    ground = t['candidates'].get('depth_ground')
+    eg = ground[sel] - gz if ground is not None else None
+    ok = np.isfinite(eg) if eg is not None else None
+    return dict(n=int(sel.sum()), v_part_m=_median(np.abs(pv)), h_part_m=_median(np.abs(ph)),
+                v_h_part_m=_median(np.abs(pv + ph)),
+                ground_m=_median(np.abs(eg[ok])) if eg is not None and ok.any() else None,
+                ground_rest_m=_median(np.abs(eg - pv - ph)[ok])
+                if eg is not None and ok.any() else None,
+                plane_m=_median(np.abs(t['plane_depth'][sel] - gz)))
 
 
 def error_statistics(table: Mapping, classes: Sequence[str],
@@ -889,12 +966,14 @@ def candidate_ap(gts: Sequence[Mapping], dts: Sequence[Mapping],
 def analyze(gts: Sequence[Mapping], dts: Sequence[Mapping],
             cam2imgs: Sequence[Optional[np.ndarray]], classes: Sequence[str],
             protocol: Optional[AnalysisProtocol] = None,
-            names: Optional[Sequence[str]] = None, oracle: bool = True) -> dict:
+            names: Optional[Sequence[str]] = None, oracle: bool = True,
+            planes: Optional[Sequence[Optional[np.ndarray]]] = None) -> dict:
     """Matching, statistics and the oracle table; a JSON-ready dict:
 
     ``classes``, ``frames``, ``match_iou``, ``stats_level``, ``distance_bins``
     (``[lo, hi]``, ``hi`` None for the open bin), ``bin_labels``,
-    ``depth_candidates``, ``errors`` (:func:`error_statistics`) and ``oracle``
+    ``depth_candidates``, ``errors`` (:func:`error_statistics`; with ``planes``, the
+    frames' calibrated planes, each cell's ``depth_budget`` too) and ``oracle``
     (``metric`` e.g. ``'AP3D_R40_moderate'``, ``level``, ``iou_3d``, ``iou_bev``,
     ``rows`` from :func:`oracle_ap`, ``replaced`` = the fields of each row,
     ``n_matched`` per class) and, with depth candidates, ``candidate_ap``
@@ -903,7 +982,8 @@ def analyze(gts: Sequence[Mapping], dts: Sequence[Mapping],
     protocol = protocol or AnalysisProtocol()
     classes = list(classes)
     matches = match_frames(gts, dts, classes, protocol.match_iou)
-    table = error_table(gts, dts, matches, cam2imgs, classes, protocol.stats_level, names)
+    table = error_table(gts, dts, matches, cam2imgs, classes, protocol.stats_level, names,
+                        planes)
     res = dict(
         classes=classes, frames=len(gts), match_iou=float(protocol.match_iou),
         stats_level=protocol.stats_level.name if protocol.stats_level else 'all',
@@ -1024,6 +1104,24 @@ def format_error_tables(res: Mapping) -> str:
                 lines.append(f'{cls:<{cw}}{lab:>7}{s["n_matched"]:6d}' +
                              ''.join(_f(edges.get(e), '.2f', 8) for e in BOX_EDGES) +
                              _f(s.get('box2d_bottom_bias_median_px'), '+.2f', 13))
+    if any((res['errors'][c][lab].get('depth_budget') or {}).get('n') for c in classes
+           for lab in labels):
+        lines += ['', 'Depth error budget of the ground-plane depth (medians of absolute '
+                  'values, m; linearised at the GT with the frame\'s calibrated plane): '
+                  'v = dz/dv x the centre\'s v error, h = dz/dh x the height error, '
+                  'ground = the depth_ground candidate, rest = ground - v - h (the plane '
+                  'map); calib = the calibrated plane\'s own error at the true centre '
+                  'and height']
+        head = (f'{"Class":<{cw}}{"Dist":>7}{"match":>6}{"v":>8}{"h":>8}{"v + h":>8}'
+                f'{"ground":>8}{"rest":>8}{"calib":>8}')
+        lines += [head, '-' * len(head)]
+        for cls in classes:
+            for lab in labels:
+                b = res['errors'][cls][lab].get('depth_budget') or {}
+                keys = ('v_part_m', 'h_part_m', 'v_h_part_m', 'ground_m', 'ground_rest_m',
+                        'plane_m')
+                lines.append(f'{cls:<{cw}}{lab:>7}{b.get("n", 0):6d}' +
+                             ''.join(_f(b.get(k), '.2f', 8) for k in keys))
     cands = res.get('depth_candidates') or []
     if cands:
         lines += ['', 'Depth candidates (|dz| m / |dz| % / bias m of each candidate, '
