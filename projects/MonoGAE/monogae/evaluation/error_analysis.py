@@ -1047,105 +1047,101 @@ def _pct(frac, fmt='.1f', width=7) -> str:
     return f'{"-":>{width}}' if frac is None else f'{f"{100.0 * frac:{fmt}}%":>{width}}'
 
 
+def _class_bin_rows(res: Mapping, cw: int, cells) -> List[str]:
+    """One line per class and distance bin: class, bin and ``cells(stats)``."""
+    return [f'{cls:<{cw}}{lab:>7}' + cells(res['errors'][cls][lab])
+            for cls in res['classes'] for lab in res['bin_labels']]
+
+
+def _table(title: str, head: str, rows: List[str]) -> List[str]:
+    return ['', title, head, '-' * len(head)] + rows
+
+
 def format_error_tables(res: Mapping) -> str:
     """The class x distance tables of :func:`analyze` (detection and depth; size,
-    heading and centre; depth candidates when the model has any)."""
+    heading and centre; 2D box edges; the depth error budget with planes; depth
+    candidates when the model has any)."""
     labels = res['bin_labels']
     classes = res['classes']
     cw = max([5] + [len(c) for c in classes]) + 1
+    first = f'{"Class":<{cw}}{"Dist":>7}'
     lines = [f'Errors of matched predictions (2D IoU >= {res["match_iou"]:.2f}, greedy by '
              f'score, per class; GT: {res["stats_level"]}; distance = hypot(x, z) of the '
-             f'GT bottom centre, m; {res["frames"]} frames)', '',
-             'Detection and depth (depth = z of the gravity centre; bias = median of '
-             'pred - GT)']
-    head = (f'{"Class":<{cw}}{"Dist":>7}{"GT":>6}{"match":>6}{"miss":>6}{"recall":>7}'
-            f'{"unm.pred":>9}{"|dz| m":>8}{"|dz| %":>8}{"bias m":>8}')
-    lines += [head, '-' * len(head)]
-    for cls in classes:
-        for lab in labels:
-            s = res['errors'][cls][lab]
-            lines.append(f'{cls:<{cw}}{lab:>7}{s["n_gt"]:6d}{s["n_matched"]:6d}'
-                         f'{s["n_unmatched_gt"]:6d}{_pct(s["recall"], ".1f", 7)}'
-                         f'{s["n_unmatched_pred"]:9d}{_f(s["depth_abs_median_m"], ".2f", 8)}'
-                         f'{_f(s["depth_rel_median_pct"], ".1f", 8)}'
-                         f'{_f(s["depth_bias_median_m"], "+.2f", 8)}')
-    lines += ['', 'Size, heading, projected centre (medians; heading % 180: the error '
-              'modulo 180 deg; >30: fraction above 30 deg; ctr: the projected centre, '
-              'image distance and |du|, |dv| apart, original pixels)']
-    head = (f'{"Class":<{cw}}{"Dist":>7}{"match":>6}{"|dl| m":>8}{"|dh| m":>8}{"|dw| m":>8}'
-            f'{"size %":>8}{"head deg":>9}{">30":>6}{"%180 deg":>9}{">30":>6}{"ctr px":>8}'
-            f'{"|du|":>6}{"|dv|":>6}')
-    lines += [head, '-' * len(head)]
-    for cls in classes:
-        for lab in labels:
-            s = res['errors'][cls][lab]
-            sz = s['size_abs_median_m']
-            lines.append(f'{cls:<{cw}}{lab:>7}{s["n_matched"]:6d}{_f(sz["l"], ".2f", 8)}'
-                         f'{_f(sz["h"], ".2f", 8)}{_f(sz["w"], ".2f", 8)}'
-                         f'{_f(s["size_rel_median_pct"], ".1f", 8)}'
-                         f'{_f(s["heading_median_deg"], ".1f", 9)}'
-                         f'{_pct(s["heading_gt30_frac"], ".0f", 6)}'
-                         f'{_f(s["heading_mod180_median_deg"], ".1f", 9)}'
-                         f'{_pct(s["heading_mod180_gt30_frac"], ".0f", 6)}'
-                         f'{_f(s["center_median_px"], ".1f", 8)}'
-                         f'{_f(s.get("center_u_median_px"), ".1f", 6)}'
-                         f'{_f(s.get("center_v_median_px"), ".1f", 6)}')
+             f'GT bottom centre, m; {res["frames"]} frames)']
+    lines += _table(
+        'Detection and depth (depth = z of the gravity centre; bias = median of pred - GT)',
+        first + f'{"GT":>6}{"match":>6}{"miss":>6}{"recall":>7}{"unm.pred":>9}'
+        f'{"|dz| m":>8}{"|dz| %":>8}{"bias m":>8}',
+        _class_bin_rows(res, cw, lambda s: (
+            f'{s["n_gt"]:6d}{s["n_matched"]:6d}{s["n_unmatched_gt"]:6d}'
+            f'{_pct(s["recall"], ".1f", 7)}{s["n_unmatched_pred"]:9d}'
+            f'{_f(s["depth_abs_median_m"], ".2f", 8)}'
+            f'{_f(s["depth_rel_median_pct"], ".1f", 8)}'
+            f'{_f(s["depth_bias_median_m"], "+.2f", 8)}')))
+    lines += _table(
+        'Size, heading, projected centre (medians; heading % 180: the error modulo 180 '
+        'deg; >30: fraction above 30 deg; ctr: the projected centre, image distance and '
+        '|du|, |dv| apart, original pixels)',
+        first + f'{"match":>6}{"|dl| m":>8}{"|dh| m":>8}{"|dw| m":>8}{"size %":>8}'
+        f'{"head deg":>9}{">30":>6}{"%180 deg":>9}{">30":>6}{"ctr px":>8}{"|du|":>6}'
+        f'{"|dv|":>6}',
+        _class_bin_rows(res, cw, lambda s: (
+            f'{s["n_matched"]:6d}' +
+            ''.join(_f(s['size_abs_median_m'][k], '.2f', 8) for k in 'lhw') +
+            f'{_f(s["size_rel_median_pct"], ".1f", 8)}'
+            f'{_f(s["heading_median_deg"], ".1f", 9)}'
+            f'{_pct(s["heading_gt30_frac"], ".0f", 6)}'
+            f'{_f(s["heading_mod180_median_deg"], ".1f", 9)}'
+            f'{_pct(s["heading_mod180_gt30_frac"], ".0f", 6)}'
+            f'{_f(s["center_median_px"], ".1f", 8)}'
+            f'{_f(s.get("center_u_median_px"), ".1f", 6)}'
+            f'{_f(s.get("center_v_median_px"), ".1f", 6)}')))
     if any('box2d_edge_abs_median_px' in res['errors'][c][lab] for c in classes
            for lab in labels):
-        lines += ['', '2D box edges (median absolute error of each edge, original pixels; '
-                  'bottom bias: median of pred - GT of the bottom edge)']
-        head = (f'{"Class":<{cw}}{"Dist":>7}{"match":>6}' +
-                ''.join(f'{e:>8}' for e in BOX_EDGES) + f'{"bottom bias":>13}')
-        lines += [head, '-' * len(head)]
-        for cls in classes:
-            for lab in labels:
-                s = res['errors'][cls][lab]
-                edges = s.get('box2d_edge_abs_median_px') or {}
-                lines.append(f'{cls:<{cw}}{lab:>7}{s["n_matched"]:6d}' +
-                             ''.join(_f(edges.get(e), '.2f', 8) for e in BOX_EDGES) +
-                             _f(s.get('box2d_bottom_bias_median_px'), '+.2f', 13))
+        lines += _table(
+            '2D box edges (median absolute error of each edge, original pixels; bottom '
+            'bias: median of pred - GT of the bottom edge)',
+            first + f'{"match":>6}' + ''.join(f'{e:>8}' for e in BOX_EDGES) +
+            f'{"bottom bias":>13}',
+            _class_bin_rows(res, cw, lambda s: (
+                f'{s["n_matched"]:6d}' +
+                ''.join(_f((s.get('box2d_edge_abs_median_px') or {}).get(e), '.2f', 8)
+                        for e in BOX_EDGES) +
+                _f(s.get('box2d_bottom_bias_median_px'), '+.2f', 13))))
     if any((res['errors'][c][lab].get('depth_budget') or {}).get('n') for c in classes
            for lab in labels):
-        lines += ['', 'Depth error budget of the ground-plane depth (medians of absolute '
-                  'values, m; linearised at the GT with the frame\'s calibrated plane): '
-                  'v = dz/dv x the centre\'s v error, h = dz/dh x the height error, '
-                  'ground = the depth_ground candidate, rest = ground - v - h (the plane '
-                  'map); calib = the calibrated plane\'s own error at the true centre '
-                  'and height']
-        head = (f'{"Class":<{cw}}{"Dist":>7}{"match":>6}{"v":>8}{"h":>8}{"v + h":>8}'
-                f'{"ground":>8}{"rest":>8}{"calib":>8}')
-        lines += [head, '-' * len(head)]
-        for cls in classes:
-            for lab in labels:
-                b = res['errors'][cls][lab].get('depth_budget') or {}
-                keys = ('v_part_m', 'h_part_m', 'v_h_part_m', 'ground_m', 'ground_rest_m',
-                        'plane_m')
-                lines.append(f'{cls:<{cw}}{lab:>7}{b.get("n", 0):6d}' +
-                             ''.join(_f(b.get(k), '.2f', 8) for k in keys))
+        keys = ('v_part_m', 'h_part_m', 'v_h_part_m', 'ground_m', 'ground_rest_m',
+                'plane_m')
+        lines += _table(
+            'Depth error budget of the ground-plane depth (medians of absolute values, m; '
+            'linearised at the GT with the frame\'s calibrated plane): v = dz/dv x the '
+            'centre\'s v error, h = dz/dh x the height error, ground = the depth_ground '
+            'candidate, rest = ground - v - h (the plane map); calib = the calibrated '
+            'plane\'s own error at the true centre and height',
+            first + f'{"match":>6}{"v":>8}{"h":>8}{"v + h":>8}{"ground":>8}{"rest":>8}'
+            f'{"calib":>8}',
+            _class_bin_rows(res, cw, lambda s: (
+                f'{(s.get("depth_budget") or {}).get("n", 0):6d}' +
+                ''.join(_f((s.get('depth_budget') or {}).get(k), '.2f', 8)
+                        for k in keys))))
     cands = res.get('depth_candidates') or []
     if cands:
-        lines += ['', 'Depth candidates (|dz| m / |dz| % / bias m of each candidate, '
-                  'matched predictions)']
         cwid = max(22, max(len(c) for c in cands) + 2)
-        head = f'{"Class":<{cw}}{"Dist":>7}{"final":>{cwid}}' + ''.join(
-            f'{c:>{cwid}}' for c in cands)
-        lines += [head, '-' * len(head)]
-        for cls in classes:
-            for lab in labels:
-                s = res['errors'][cls][lab]
 
-                def cell(a, r, b):
-                    if a is None:
-                        return f'{"-":>{cwid}}'
-                    return f'{f"{a:.2f} / {r:.1f} / {b:+.2f}":>{cwid}}'
-                row = f'{cls:<{cw}}{lab:>7}' + cell(s['depth_abs_median_m'],
-                                                    s['depth_rel_median_pct'],
-                                                    s['depth_bias_median_m'])
-                for c in cands:
-                    cs = s['candidates'].get(c) or {}
-                    row += cell(cs.get('abs_median_m'), cs.get('rel_median_pct'),
-                                cs.get('bias_median_m'))
-                lines.append(row)
+        def cell(a, r, b):
+            if a is None:
+                return f'{"-":>{cwid}}'
+            return f'{f"{a:.2f} / {r:.1f} / {b:+.2f}":>{cwid}}'
+
+        def cells(s):
+            return cell(s['depth_abs_median_m'], s['depth_rel_median_pct'],
+                        s['depth_bias_median_m']) + ''.join(
+                cell(*((s['candidates'].get(c) or {}).get(k) for k in (
+                    'abs_median_m', 'rel_median_pct', 'bias_median_m'))) for c in cands)
+        lines += _table('Depth candidates (|dz| m / |dz| % / bias m of each candidate, '
+                        'matched predictions)',
+                        first + f'{"final":>{cwid}}' + ''.join(f'{c:>{cwid}}' for c in cands),
+                        _class_bin_rows(res, cw, cells))
     return '\n'.join(lines) + '\n'
 
 
