@@ -66,6 +66,72 @@ def test_heatmap_peaks_and_regression_cells_at_the_projected_centres():
     assert len(b0) == sum(len(g['labels']) for g in gts)
 
 
+def _reference_targets(head, gts, dense, metas):
+    """The targets object by object with mmdet's ``gen_gaussian_target`` (the loop
+    that ``DenseProposalHead.targets`` replaces)."""
+    from mmdet.models.utils.gaussian_target import gaussian_radius, gen_gaussian_target
+    h, w = dense['grid']
+    sx, sy = dense['stride']
+    heat = dense['cls'].new_zeros((len(gts), head.num_classes, h, w))
+    b_idx, c_idx, g_idx = [], [], []
+    r = head.reg_radius
+    for b, (gt, meta) in enumerate(zip(gts, metas)):
+        n = len(gt['labels'])
+        if n == 0:
+            continue
+        img_h, img_w = meta['img_shape'][:2]
+        uv = gt['center'] * gt['center'].new_tensor([float(img_w), float(img_h)])
+        ix = (uv[:, 0] / sx).floor().long().clamp(0, w - 1)
+        iy = (uv[:, 1] / sy).floor().long().clamp(0, h - 1)
+        box = gt['bboxes_2d']
+        bw = ((box[:, 2] - box[:, 0]) / sx).clamp(min=0)
+        bh = ((box[:, 3] - box[:, 1]) / sy).clamp(min=0)
+        for j in range(n):
+            rad = max(0, int(gaussian_radius((float(bh[j]), float(bw[j])),
+                                             head.min_overlap)))
+            gen_gaussian_target(heat[b, int(gt['labels'][j])], [int(ix[j]), int(iy[j])],
+                                rad)
+        for j in range(n):
+            for dy in range(-r, r + 1):
+                for dx in range(-r, r + 1):
+                    x, y = int(ix[j]) + dx, int(iy[j]) + dy
+                    if 0 <= x < w and 0 <= y < h:
+                        b_idx.append(b)
+                        c_idx.append(y * w + x)
+                        g_idx.append(j)
+    return heat.flatten(2).transpose(1, 2), b_idx, c_idx, g_idx
+
+
+@pytest.mark.parametrize('reg_radius', [0, 1, 2])
+def test_targets_are_mmdets_per_object_gaussians_bitwise(reg_radius):
+    """All frames drawn at once (draw_gaussian_targets, one scatter) give the heatmaps
+    of mmdet's gen_gaussian_target called object by object, bit for bit, with
+    overlapping Gaussians of several radii, centres clamped at the border, frames of
+    different sizes and an empty frame; the regression cells in the same order."""
+    model = _model(reg_radius=reg_radius)
+    head = model.proposal_head
+    batch = make_fake_batch(3, HW, num_objects=(9, 0, 14), seed=3, depth_range=(4., 40.))
+    data, gts = _head_gts(model, batch)
+    metas = [dict(ds.metainfo) for ds in data['data_samples']]
+    metas[2]['img_shape'] = (HW[0] - 9, HW[1] - 21)  # a smaller unpadded frame
+    # centres beyond the border (clamped) and a very large box (radius > grid)
+    gts[2]['center'][0] = torch.tensor([1.05, -0.1])
+    gts[2]['bboxes_2d'][1] = torch.tensor([-40., -30., 300., 200.])
+    h, w = HW[0] // 4, HW[1] // 4
+    dense = dict(cls=torch.zeros(3, h * w, 3), grid=(h, w), stride=(4.0, 4.0))
+    heat, b_idx, c_idx, g_idx = head.targets(gts, dense, metas)
+    ref_heat, rb, rc, rg = _reference_targets(head, gts, dense, metas)
+    assert torch.equal(heat, ref_heat)
+    assert (heat > 0).sum() > 50 and heat.max() == 1.0
+    assert b_idx.tolist() == rb and c_idx.tolist() == rc and g_idx.tolist() == rg
+    # no object at all: empty heatmaps and assignments
+    empty = [dict(g, labels=g['labels'][:0], center=g['center'][:0],
+                  bboxes_2d=g['bboxes_2d'][:0]) for g in gts]
+    heat0, b0, c0, g0 = head.targets(empty, dense, metas)
+    assert heat0.shape == heat.shape and heat0.abs().sum() == 0
+    assert len(b0) == len(c0) == len(g0) == 0
+
+
 def test_query_selection_takes_local_maxima_in_score_order():
     model = _model()
     head = model.proposal_head

@@ -275,3 +275,39 @@ def test_ground_targets_of_smaller_images_are_padded_and_masked():
     assert torch.equal(mask[1, :6, :10], samples[1].gt_ground_mask)
     with pytest.raises(ValueError, match='gt_ground_map has shape'):
         gm.get_targets(samples, (6, 10), 'cpu')
+
+
+def test_cached_sine_positional_encoding_is_mmdets_and_computed_once(monkeypatch):
+    """CachedSinePositionalEncoding: mmdet's SinePositionalEncoding bitwise, for
+    unpadded inputs of several shapes and with a mask; an unpadded shape is computed
+    once (the same tensor comes back), masks every time; inference-mode results are
+    kept apart; a deep copy starts with an empty cache."""
+    import copy
+
+    from mmdet.models.layers import SinePositionalEncoding
+
+    from monogae.models.layers import CachedSinePositionalEncoding
+    for kw in (dict(num_feats=16), dict(num_feats=16, normalize=True, offset=-0.5)):
+        ref, enc = SinePositionalEncoding(**kw), CachedSinePositionalEncoding(**kw)
+        calls = []
+        real = SinePositionalEncoding.forward
+        monkeypatch.setattr(SinePositionalEncoding, 'forward',
+                            lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+        for shape in ((2, 32, 6, 10), (1, 32, 3, 5), (2, 32, 6, 10)):
+            feat = torch.randn(shape)
+            assert torch.equal(enc(None, input=feat), real(ref, None, input=feat))
+        assert len(calls) == 2  # two distinct shapes, each computed once
+        feat = torch.randn(2, 32, 6, 10)
+        assert enc(None, input=feat) is enc(None, input=feat)
+        mask = torch.zeros(2, 6, 10, dtype=torch.bool)
+        mask[1, :, 7:] = True
+        n = len(calls)
+        assert torch.equal(enc(mask), real(ref, mask))
+        enc(mask)
+        assert len(calls) == n + 2  # masked: computed every time
+        with torch.inference_mode():
+            inf = enc(None, input=feat)
+        assert inf.is_inference() and not enc(None, input=feat).is_inference()
+        dup = copy.deepcopy(enc)
+        assert dup._cache == {} and len(enc._cache) == 3
+        monkeypatch.undo()

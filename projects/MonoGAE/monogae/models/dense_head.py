@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from mmdet.models.layers.transformer import MLP, inverse_sigmoid
 from mmdet.models.layers.transformer.utils import coordinate_to_encoding
-from mmdet.models.utils.gaussian_target import gaussian_radius, gen_gaussian_target
+from mmdet.models.utils.gaussian_target import gaussian2D, gaussian_radius
 from mmdet.utils import reduce_mean
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule, bias_init_with_prob
@@ -41,7 +41,7 @@ from torch import Tensor, nn
 from .coder import as_cam2img_tensor, depth_to_logit
 from .denoising import noised_references
 
-__all__ = ['DenseProposalHead']
+__all__ = ['DenseProposalHead', 'draw_gaussian_targets']
 
 
 def _take(t: Tensor, idx: Tensor) -> Tensor:
@@ -49,6 +49,50 @@ def _take(t: Tensor, idx: Tensor) -> Tensor:
     if t.dim() == 2:
         return t.gather(1, idx)
     return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1]))
+
+# mmdet's Gaussian kernels (``gaussian2D``, sigma = diameter / 6) by radius, dtype and
+# device: the same few radii recur every step
+_KERNELS: Dict[tuple, Tensor] = {}
+
+
+def _gaussian_kernel(radius: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    key = (radius, dtype, str(device))
+    if key not in _KERNELS:
+        _KERNELS[key] = gaussian2D(radius, sigma=(2 * radius + 1) / 6, dtype=dtype,
+                                   device=device)
+    return _KERNELS[key]
+
+
+def draw_gaussian_targets(heat: Tensor, batch: Tensor, labels: Tensor, ix: Tensor,
+                          iy: Tensor, radii: Sequence[int]) -> Tensor:
+    """Draw CenterNet Gaussians into ``heat`` (B, K, H, W) in place, keeping the
+    maximum where they overlap, and return it.
+
+    Object j (all (M,) tensors on ``heat``'s device, ``radii`` host ints) gets mmdet's
+    ``gaussian2D`` kernel of radius ``radii[j]`` centred on cell ``(ix[j], iy[j])`` of
+    frame ``batch[j]``, class ``labels[j]``, clipped to the grid: the result of
+    ``gen_gaussian_target`` called object by object, bitwise (the maximum is exact
+    in any order), in one ``scatter_reduce``.
+    """
+    if not len(radii):
+        return heat
+    _, k, h, w = heat.shape
+    big = max(radii)
+    side = 2 * big + 1
+    uniq = sorted(set(radii))
+    table = heat.new_zeros((len(uniq), side, side))
+    for i, r in enumerate(uniq):
+        table[i, big - r:big + r + 1, big - r:big + r + 1] = _gaussian_kernel(
+            r, heat.dtype, heat.device)
+    slot = torch.as_tensor([uniq.index(r) for r in radii], device=heat.device)
+    offs = torch.arange(-big, big + 1, device=heat.device)
+    x = ix[:, None, None] + offs[None, None, :]  # (M, 1, side)
+    y = iy[:, None, None] + offs[None, :, None]  # (M, side, 1)
+    ok = ((x >= 0) & (x < w)) & ((y >= 0) & (y < h))  # (M, side, side)
+    cell = ((batch * k + labels)[:, None, None] * h + y) * w + x
+    heat.view(-1).scatter_reduce_(0, cell[ok], table[slot][ok], 'amax')
+    return heat
+
 
 # entries of the dense outputs that are not per-cell predictions
 _NOT_PREDICTIONS = ('feat', 'grid', 'stride', 'raw', 'scene_log_depth')
@@ -359,44 +403,47 @@ class DenseProposalHead(BaseModule):
     def targets(self, gts: List[Dict[str, Tensor]], dense: Dict[str, Tensor],
                 metas: List[dict]) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """Gaussian heatmaps (B, N, K) and the regression assignment ``(batch, cell,
-        gt)`` (each (P,)) from encoded targets (``MonoGAEHead._collect_gt``)."""
+        gt)`` (each (P,)) from encoded targets (``MonoGAEHead._collect_gt``).
+
+        All frames at once: the Gaussians' radii come from the 2D boxes in one host
+        transfer, and :func:`draw_gaussian_targets` draws them in one scatter (the
+        heatmaps of mmdet's per-object ``gen_gaussian_target``, bitwise)."""
         h, w = dense['grid']
         sx, sy = dense['stride']
         device = dense['cls'].device
         heat = dense['cls'].new_zeros((len(gts), self.num_classes, h, w))
-        b_idx, c_idx, g_idx = [], [], []
+        counts = [len(gt['labels']) for gt in gts]
+        e = torch.zeros(0, dtype=torch.long, device=device)
+        if not sum(counts):
+            return heat.flatten(2).transpose(1, 2), e, e, e
+        frames = [b for b, n in enumerate(counts) if n]
+        center = torch.cat([gts[b]['center'] for b in frames])
+        scale = center.new_tensor([[float(metas[b]['img_shape'][1]),
+                                    float(metas[b]['img_shape'][0])]
+                                   for b in frames for _ in range(counts[b])])
+        uv = center * scale
+        ix = (uv[:, 0] / sx).floor().long().clamp(0, w - 1)
+        iy = (uv[:, 1] / sy).floor().long().clamp(0, h - 1)
+        box = torch.cat([gts[b]['bboxes_2d'] for b in frames])
+        bw = ((box[:, 2] - box[:, 0]) / sx).clamp(min=0)
+        bh = ((box[:, 3] - box[:, 1]) / sy).clamp(min=0)
+        radii = [max(0, int(gaussian_radius((bh_j, bw_j), self.min_overlap)))
+                 for bh_j, bw_j in torch.stack([bh, bw], 1).tolist()]
+        batch = torch.cat([torch.full((counts[b],), b, dtype=torch.long) for b in frames])
+        labels = torch.cat([gts[b]['labels'] for b in frames]).long()
+        draw_gaussian_targets(heat, batch.to(device), labels.to(device), ix.to(device),
+                              iy.to(device), radii)
+        # regression cells: the centre's cell and its neighbours within reg_radius
         r = self.reg_radius
-        for b, (gt, meta) in enumerate(zip(gts, metas)):
-            n = len(gt['labels'])
-            if n == 0:
-                continue
-            img_h, img_w = meta['img_shape'][:2]
-            uv = gt['center'] * gt['center'].new_tensor([float(img_w), float(img_h)])
-            ix = (uv[:, 0] / sx).floor().long().clamp(0, w - 1)
-            iy = (uv[:, 1] / sy).floor().long().clamp(0, h - 1)
-            box = gt['bboxes_2d']
-            bw = ((box[:, 2] - box[:, 0]) / sx).clamp(min=0)
-            bh = ((box[:, 3] - box[:, 1]) / sy).clamp(min=0)
-            for j in range(n):
-                rad = max(0, int(gaussian_radius((float(bh[j]), float(bw[j])),
-                                                 self.min_overlap)))
-                gen_gaussian_target(heat[b, int(gt['labels'][j])],
-                                    [int(ix[j]), int(iy[j])], rad)
-            offs = torch.arange(-r, r + 1, device=device)
-            dy, dx = torch.meshgrid(offs, offs, indexing='ij')
-            cx = (ix.to(device)[:, None] + dx.reshape(1, -1))
-            cy = (iy.to(device)[:, None] + dy.reshape(1, -1))
-            ok = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
-            gidx = torch.arange(n, device=device)[:, None].expand_as(cx)
-            cells = (cy * w + cx)[ok]
-            b_idx.append(torch.full_like(cells, b))
-            c_idx.append(cells)
-            g_idx.append(gidx[ok])
+        offs = torch.arange(-r, r + 1, device=device)
+        dy, dx = torch.meshgrid(offs, offs, indexing='ij')
+        cx = ix.to(device)[:, None] + dx.reshape(1, -1)
+        cy = iy.to(device)[:, None] + dy.reshape(1, -1)
+        ok = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+        gidx = torch.cat([torch.arange(counts[b]) for b in frames]).to(device)
         heat = heat.flatten(2).transpose(1, 2)
-        if not b_idx:
-            e = torch.zeros(0, dtype=torch.long, device=device)
-            return heat, e, e, e
-        return heat, torch.cat(b_idx), torch.cat(c_idx), torch.cat(g_idx)
+        return (heat, batch.to(device)[:, None].expand_as(cx)[ok], (cy * w + cx)[ok],
+                gidx[:, None].expand_as(cx)[ok])
 
     def scene_depth_targets(self, gts: List[Dict[str, Tensor]], dense: Dict[str, Tensor],
                             metas: List[dict]) -> Tuple[Tensor, Tensor]:

@@ -28,7 +28,6 @@ import torch
 import torch.nn.functional as F
 from mmengine.logging import print_log
 from mmengine.model import xavier_init
-from mmdet.models.layers import SinePositionalEncoding
 from mmdet3d.models.detectors import Base3DDetector
 from mmdet3d.registry import MODELS
 from mmdet3d.structures import CameraInstance3DBoxes
@@ -37,6 +36,7 @@ from torch.nn.init import normal_
 
 from .denoising import check_denoising_cfg, denoising_attn_mask
 from .hybrid import check_one_to_many_cfg, hybrid_attn_mask
+from .layers import CachedSinePositionalEncoding
 
 __all__ = ['MonoGAE']
 
@@ -217,7 +217,7 @@ class MonoGAE(Base3DDetector):
                          test_cfg=test_cfg)
         self.bbox_head = MODELS.build(bbox_head)
 
-        self.positional_encoding = SinePositionalEncoding(**positional_encoding)
+        self.positional_encoding = CachedSinePositionalEncoding(**positional_encoding)
         if 2 * self.positional_encoding.num_feats != self.embed_dims:
             raise ValueError('positional_encoding.num_feats * 2 must equal embed_dims')
         self.level_embed = nn.Parameter(torch.empty(num_feature_levels, self.embed_dims))

@@ -25,12 +25,11 @@ import torch
 import torch.nn.functional as F
 from mmcv.cnn import ConvModule
 from mmdet.models.backbones.resnet import BasicBlock
-from mmdet.models.layers import SinePositionalEncoding
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from .layers import GroundEncoder
+from .layers import CachedSinePositionalEncoding, GroundEncoder
 
 __all__ = ['GroundFeatureModule', 'GROUND_REPR_CHANNELS']
 
@@ -114,7 +113,7 @@ class GroundFeatureModule(BaseModule):
         else:
             self.convs = nn.Identity()
 
-        self.positional_encoding = SinePositionalEncoding(**positional_encoding)
+        self.positional_encoding = CachedSinePositionalEncoding(**positional_encoding)
         if 2 * self.positional_encoding.num_feats != embed_dims:
             raise ValueError(f'positional_encoding.num_feats * 2 must equal embed_dims '
                              f'({embed_dims}), got {self.positional_encoding.num_feats}')

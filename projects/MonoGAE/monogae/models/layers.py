@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from mmcv.cnn import build_norm_layer
 from mmcv.cnn.bricks.transformer import FFN
+from mmdet.models.layers import SinePositionalEncoding
 from mmdet.models.layers.transformer import (DeformableDetrTransformerEncoder,
                                              DetrTransformerEncoder,
                                              DetrTransformerEncoderLayer, inverse_sigmoid)
@@ -24,10 +25,50 @@ from torch import Tensor, nn
 __all__ = [
     'build_deformable_attention', 'DeformableEncoderLayer', 'VisualEncoder',
     'EfficientMultiheadAttention', 'GroundCrossAttention', 'GroundEncoder',
-    'GroundGuidedDecoderLayer', 'GroundGuidedDecoder', 'references_to_boxes'
+    'GroundGuidedDecoderLayer', 'GroundGuidedDecoder', 'references_to_boxes',
+    'CachedSinePositionalEncoding'
 ]
 
 DEFAULT_MSDA_TYPE = 'MultiScaleDeformableAttention'
+
+
+class CachedSinePositionalEncoding(SinePositionalEncoding):
+    """mmdet's ``SinePositionalEncoding`` whose result for an unpadded input
+    (``mask=None``) is kept per input shape.
+
+    Without a mask the encoding depends only on ``(B, H, W)``, device and dtype (the
+    module has no parameters), and every training step of one input size asks for the
+    same few maps: each is computed once, by mmdet's code at that shape (so bitwise
+    the same), and reused.  Masked inputs are computed every time.  Results made under
+    ``torch.inference_mode`` are kept apart from the others (inference tensors cannot
+    enter autograd).  The returned tensor is shared: callers must not modify it in
+    place.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._cache = {}
+
+    def forward(self, mask: Optional[Tensor], input: Optional[Tensor] = None) -> Tensor:
+        if mask is not None or input is None:
+            return super().forward(mask, input)
+        b, _, h, w = input.shape
+        key = (b, h, w, input.device, torch.is_inference_mode_enabled())
+        pos = self._cache.get(key)
+        if pos is None:
+            with torch.no_grad():
+                pos = super().forward(None, input)
+            self._cache[key] = pos
+        return pos
+
+    def __deepcopy__(self, memo):
+        # a copy (mmengine's EMA, TTA wrappers) starts with an empty cache
+        cls = self.__class__
+        new = cls.__new__(cls)
+        memo[id(self)] = new
+        for k, v in self.__dict__.items():
+            setattr(new, k, {} if k == '_cache' else copy.deepcopy(v, memo))
+        return new
 
 
 def build_deformable_attention(cfg: dict) -> nn.Module:
