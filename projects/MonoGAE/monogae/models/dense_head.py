@@ -429,20 +429,21 @@ class DenseProposalHead(BaseModule):
         bh = ((box[:, 3] - box[:, 1]) / sy).clamp(min=0)
         radii = [max(0, int(gaussian_radius((bh_j, bw_j), self.min_overlap)))
                  for bh_j, bw_j in torch.stack([bh, bw], 1).tolist()]
-        batch = torch.cat([torch.full((counts[b],), b, dtype=torch.long) for b in frames])
-        labels = torch.cat([gts[b]['labels'] for b in frames]).long()
-        draw_gaussian_targets(heat, batch.to(device), labels.to(device), ix.to(device),
-                              iy.to(device), radii)
+        ix, iy = ix.to(device), iy.to(device)
+        batch = torch.cat([torch.full((counts[b],), b, dtype=torch.long)
+                           for b in frames]).to(device)
+        labels = torch.cat([gts[b]['labels'] for b in frames]).long().to(device)
+        draw_gaussian_targets(heat, batch, labels, ix, iy, radii)
         # regression cells: the centre's cell and its neighbours within reg_radius
         r = self.reg_radius
         offs = torch.arange(-r, r + 1, device=device)
         dy, dx = torch.meshgrid(offs, offs, indexing='ij')
-        cx = ix.to(device)[:, None] + dx.reshape(1, -1)
-        cy = iy.to(device)[:, None] + dy.reshape(1, -1)
+        cx = ix[:, None] + dx.reshape(1, -1)
+        cy = iy[:, None] + dy.reshape(1, -1)
         ok = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
         gidx = torch.cat([torch.arange(counts[b]) for b in frames]).to(device)
         heat = heat.flatten(2).transpose(1, 2)
-        return (heat, batch.to(device)[:, None].expand_as(cx)[ok], (cy * w + cx)[ok],
+        return (heat, batch[:, None].expand_as(cx)[ok], (cy * w + cx)[ok],
                 gidx[:, None].expand_as(cx)[ok])
 
     def scene_depth_targets(self, gts: List[Dict[str, Tensor]], dense: Dict[str, Tensor],
