@@ -116,7 +116,13 @@ max_epochs = 60
 train_cfg = dict(type='EpochBasedTrainLoop', max_epochs=max_epochs, val_interval=20)
 # a step whose gradient norm is not finite is skipped (weights unchanged, counted and
 # logged; training stops after 3 in a row): monogae.engine.optim
-optim_wrapper = dict(type='SkipNonFiniteOptimWrapper', optimizer=dict(lr=5e-4),
+# AdamW's second moment with a memory of about 20 steps (betas (0.9, 0.95); PyTorch's
+# default 0.999): better in both training seeds of the main job (docs/learning.md,
+# nineteenth session, rows B95: Car AP3D 24.96 / 22.33 -> 27.48 / 23.93 after the same
+# 2400 steps, flip TTA 26.22 / 28.22 -> 30.30 / 33.24; betas (0.9, 0.99) in between:
+# 25.78 / 23.76)
+optim_wrapper = dict(type='SkipNonFiniteOptimWrapper',
+                     optimizer=dict(lr=5e-4, betas=(0.9, 0.95)),
                      clip_grad=dict(max_norm=1.0))
 param_scheduler = [
     dict(type='MultiStepLR', begin=0, end=max_epochs, by_epoch=True, milestones=[40, 52],

@@ -6,6 +6,9 @@ import torch
 import torch.nn as nn
 from mmengine.config import Config
 from mmengine.optim import build_optim_wrapper
+from mmengine.registry import init_default_scope
+
+import monogae  # noqa: F401  (registers the configs' SkipNonFiniteOptimWrapper)
 
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 
@@ -18,15 +21,20 @@ def _net(seed):
                          nn.Linear(4 * 6 * 6, 2))
 
 
-@pytest.mark.parametrize('config', ['configs/monogae_r50.py',
-                                    'configs/monogae_r18_synthetic.py'])
-def test_configs_build_a_fused_adamw(config):
+@pytest.mark.parametrize('config,betas', [
+    # the paper's recipe: AdamW's default moments
+    ('configs/monogae_r50.py', (0.9, 0.999)),
+    # the main job's: a second moment of about 20 steps (docs/learning.md, rows B95)
+    ('configs/monogae_r18_synthetic.py', (0.9, 0.95))])
+def test_configs_build_a_fused_adamw(config, betas):
     cfg = Config.fromfile(osp.join(ROOT, config))
+    init_default_scope('mmdet3d')  # the plugin's wrappers live in mmdet3d's registry
     ow = build_optim_wrapper(_net(0), cfg.optim_wrapper)
     opt = ow.optimizer
     assert isinstance(opt, torch.optim.AdamW)
     assert opt.defaults['fused'] is True and not opt.defaults['foreach']
     assert opt.defaults['lr'] == cfg.optim_wrapper.optimizer.lr
+    assert tuple(opt.defaults['betas']) == betas
 
 
 def test_fused_adamw_takes_the_per_tensor_step():

@@ -736,6 +736,77 @@ def test_reported_corner_depth_is_computed_for_kept_predictions_only():
     assert torch.isfinite(r3[0].depth_direct).all()
 
 
+def test_depth_output_places_the_boxes_at_the_chosen_candidate():
+    """test_cfg.depth_output='corners' / 'ground': each output box's gravity centre
+    takes that candidate's depth where it is finite (the fused depth where the
+    candidate's rays miss the plane), moved along the ray of its projected centre;
+    the boxes, scores, sizes and observation angles are otherwise the fused output's.
+    An unknown value, or a candidate the head does not have, is refused."""
+    model = _keypoint_model(depth_from_corners=False)
+    head = model.bbox_head
+    head.test_cfg.update(score_thr=0.0, max_per_img=10)  # an untrained model's scores
+    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
+    model.eval()
+    data = model.data_preprocessor(copy.deepcopy(batch), False)
+    seen = {}
+    orig = head.predict_by_feat
+
+    def spy(outs, metas, rescale=True, ground_map=None):
+        seen.update(outs=outs, metas=metas, ground_map=ground_map)
+        return orig(outs, metas, rescale=rescale, ground_map=ground_map)
+
+    head.predict_by_feat = spy
+    with torch.no_grad():
+        model.predict(data['inputs'], data['data_samples'])
+    outs, metas, gmap = seen['outs'], seen['metas'], seen['ground_map']
+    # one query whose bottom corners point above the horizon: no corners candidate
+    outs = {k: v.clone() for k, v in outs.items()}
+    fused, _ = orig(outs, metas, ground_map=gmap)
+    q0 = int(fused[0].query_index[0])
+    kpt = outs['kpt'][0, q0].reshape(8, 2)
+    kpt[:, 1] = -outs['center'][0, q0, 1]
+    outs['kpt'][0, q0] = kpt.reshape(-1)
+    fused, _ = orig(outs, metas, ground_map=gmap)
+    for name in ('corners', 'ground'):
+        head.test_cfg['depth_output'] = name
+        moved, _ = orig(outs, metas, ground_map=gmap)
+        for f, m, meta in zip(fused, moved, metas):
+            assert torch.equal(f.query_index, m.query_index)
+            assert torch.equal(f.scores_3d, m.scores_3d)
+            cand = getattr(f, f'depth_{name}')
+            ok = torch.isfinite(cand) & (cand > 0)
+            z = m.bboxes_3d.gravity_center[:, 2]
+            torch.testing.assert_close(z[ok], cand[ok])
+            torch.testing.assert_close(z[~ok], f.bboxes_3d.gravity_center[~ok, 2])
+            cam = torch.as_tensor(meta['cam2img'], dtype=torch.float32)[:3, :3]
+
+            def uv(boxes):
+                p = boxes.gravity_center @ cam.T
+                return p[:, :2] / p[:, 2:]
+
+            torch.testing.assert_close(uv(m.bboxes_3d), uv(f.bboxes_3d), atol=1e-3,
+                                       rtol=0)
+            torch.testing.assert_close(m.bboxes_3d.dims, f.bboxes_3d.dims)
+            alpha = lambda b: b.yaw - torch.atan2(b.gravity_center[:, 0],  # noqa: E731
+                                                  b.gravity_center[:, 2])
+            torch.testing.assert_close(torch.remainder(alpha(m.bboxes_3d) -
+                                                       alpha(f.bboxes_3d) + 3.0, 6.2832),
+                                       torch.full_like(m.scores_3d, 3.0), atol=1e-3,
+                                       rtol=0)
+        if name == 'corners':
+            k = (moved[0].query_index == q0).nonzero()[0, 0]
+            assert not torch.isfinite(fused[0].depth_corners[k])
+            assert (fused[0].depth_corners != fused[0].bboxes_3d.gravity_center[:, 2]).any()
+    cfg = copy.deepcopy(Config.fromfile(SMALL).model)
+    cfg.test_cfg = dict(depth_output='median')  # the detector passes it to the head
+    with pytest.raises(ValueError, match='depth_output'):
+        MODELS.build(cfg)
+    cfg.test_cfg = dict(depth_output='corners')
+    cfg.bbox_head.update(depth_from_ground='pred', with_keypoints=False)
+    with pytest.raises(ValueError, match='with_keypoints'):
+        MODELS.build(cfg)
+
+
 def test_center_weights_by_depth_weigh_far_objects_by_their_metric_cost():
     """(z / z0) ** p per axis, z0 ** p the mean of z ** p: mean 1 per axis (the loss
     keeps its scale), v (p = 2) grows with the square of the depth, clipped."""

@@ -119,6 +119,9 @@ def threshold_scores(instances) -> Tensor:
     return instances.cls_scores if 'cls_scores' in instances else instances.scores_3d
 
 # KITTI-style mean sizes (l, h, w) in metres
+# test_cfg.depth_output: the depth of the output boxes (MonoGAEHead)
+DEPTH_OUTPUTS = ('fused', 'corners', 'ground', 'direct')
+
 _DEFAULT_MEAN_SIZE = {
     'Car': (3.88, 1.53, 1.63), 'Van': (5.08, 2.21, 1.90), 'Truck': (10.1, 3.25, 2.59),
     'Big_Vehicle': (9.0, 3.0, 2.5), 'Bus': (11.0, 3.2, 2.7),
@@ -210,7 +213,13 @@ class MonoGAEHead(BaseModule):
             probability stays in ``cls_scores``, see :func:`threshold_scores`);
             ``nms_iou_thr`` (float, optional): per-class NMS of the decoded 2D boxes
             (duplicates of one object among the queries); ``quality_score`` (bool,
-            default True): with ``with_quality``, scores x the predicted 3D IoU.
+            default True): with ``with_quality``, scores x the predicted 3D IoU;
+            ``depth_output`` (default ``'fused'``): the depth of the output boxes, the
+            fused depth or one candidate (``'corners'``, ``'ground'``, ``'direct'``),
+            which replaces the fused depth wherever it is finite and positive (a box
+            moves along the ray of its projected centre; its observation angle, size
+            and score are kept).  ``'corners'`` needs ``with_keypoints`` and
+            ``depth_from_ground``, ``'ground'`` the latter.
     """
 
     def __init__(self,
@@ -278,6 +287,15 @@ class MonoGAEHead(BaseModule):
         self.with_quality = bool(with_quality)
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
+        depth_output = self.test_cfg.get('depth_output', 'fused')
+        if depth_output not in DEPTH_OUTPUTS:
+            raise ValueError(f'test_cfg.depth_output must be one of {DEPTH_OUTPUTS}, '
+                             f'got {depth_output!r}')
+        if depth_output in ('ground', 'corners') and depth_from_ground is None:
+            raise ValueError(f"test_cfg.depth_output={depth_output!r} needs a ground-plane "
+                             'depth candidate (depth_from_ground)')
+        if depth_output == 'corners' and not with_keypoints:
+            raise ValueError("test_cfg.depth_output='corners' needs with_keypoints=True")
         self.train_cfg.setdefault('assigner', _default_assigner())
         self.assigner = TASK_UTILS.build(self.train_cfg['assigner'])
 
@@ -830,6 +848,29 @@ class MonoGAEHead(BaseModule):
         return self.predict_by_feat({k: v[-1] for k, v in outs.items()}, metas,
                                     rescale=rescale, ground_map=ground_map)
 
+    def _depth_candidates(self, outs: Dict[str, Tensor], b: int, q: Tensor, meta: dict,
+                          ground_map: Optional[Tensor]) -> Dict[str, Tensor]:
+        """``{'depth_direct', 'depth_ground', 'depth_corners': (n,)}`` of the queries
+        ``q`` of image ``b`` (those the model has; NaN where invalid).  The bottom
+        corners' candidate of a keypoint model that does not fuse it is computed here
+        from ``ground_map`` (1, 4, Hg, Wg) of the image (or its ``denorm``)."""
+        cands = {}
+        for name, valid in (('depth_direct', None), ('depth_ground', 'ground_valid'),
+                            ('depth_corners', 'corners_valid')):
+            if name in outs:
+                v = outs[name][b, q]
+                if valid in outs:
+                    v = v.masked_fill(~outs[valid][b, q], float('nan'))
+                cands[name] = v
+        if 'kpt' in outs and 'depth_corners' not in outs and \
+                self.depth_from_ground is not None:
+            gmap = ground_map[b:b + 1] if ground_map is not None else None
+            z, ok = self.corner_ground_depth(
+                outs['center'][b, q][None, None], outs['kpt'][b, q][None, None],
+                [meta], gmap)
+            cands['depth_corners'] = z[0, 0].masked_fill(~ok[0, 0], float('nan'))
+        return cands
+
     def predict_by_feat(self, outs: Dict[str, Tensor], batch_img_metas: List[dict],
                         rescale: bool = True, ground_map: Optional[Tensor] = None
                         ) -> Tuple[List[InstanceData], List[InstanceData]]:
@@ -865,7 +906,12 @@ class MonoGAEHead(BaseModule):
             if 'quality' in outs and self.test_cfg.get('quality_score', True):
                 scores = scores * outs['quality'][b, q].sigmoid()
             center, lrtb = outs['center'][b, q], outs['lrtb'][b, q]
+            candidates = self._depth_candidates(outs, b, q, meta, ground_map)
             depth = outs['depth'][b, q]
+            depth_output = self.test_cfg.get('depth_output', 'fused')
+            if depth_output != 'fused':
+                cand = candidates[f'depth_{depth_output}']
+                depth = torch.where(torch.isfinite(cand) & (cand > 0), cand, depth)
             dims = self.mean_size[labels] + outs['dim_res'][b, q]
             dims = dims.clamp(min=1e-2)
             bins = outs['angle_cls'][b, q].argmax(-1)
@@ -885,6 +931,7 @@ class MonoGAEHead(BaseModule):
                 boxes3d, boxes2d, scores, labels, q, cls_scores = (
                     boxes3d[keep], boxes2d[keep], scores[keep], labels[keep], q[keep],
                     cls_scores[keep])
+                candidates = {n: v[keep] for n, v in candidates.items()}
             if rescale:
                 bboxes_3d, boxes2d = boxes_to_original(
                     boxes3d, boxes2d, bool(meta.get('flip', False)),
@@ -902,20 +949,8 @@ class MonoGAEHead(BaseModule):
             r3.depth_log_var = outs['depth_log_var'][b, q]
             # the depth candidates (z of the gravity centre, metres; a flip keeps z;
             # NaN where the candidate's ray misses the plane)
-            for name, valid in (('depth_direct', None), ('depth_ground', 'ground_valid'),
-                                ('depth_corners', 'corners_valid')):
-                if name in outs:
-                    v = outs[name][b, q]
-                    if valid in outs:
-                        v = v.masked_fill(~outs[valid][b, q], float('nan'))
-                    setattr(r3, name, v)
-            if 'kpt' in outs and 'depth_corners' not in outs and \
-                    self.depth_from_ground is not None:
-                gmap = ground_map[b:b + 1] if ground_map is not None else None
-                z, ok = self.corner_ground_depth(
-                    outs['center'][b, q][None, None], outs['kpt'][b, q][None, None],
-                    [meta], gmap)
-                r3.depth_corners = z[0, 0].masked_fill(~ok[0, 0], float('nan'))
+            for name, v in candidates.items():
+                setattr(r3, name, v)
             r3.query_index = q  # which decoder query each prediction comes from
             r2 = InstanceData()
             r2.bboxes = boxes2d
