@@ -691,11 +691,10 @@ def test_depth_from_corners_is_a_trained_third_candidate_of_both_heads():
         MODELS.build(bad)
 
 
-def test_reported_corner_depth_is_computed_for_kept_predictions_only():
-    """Without depth_from_corners the corners' candidate is not computed for every
-    query and dense cell (the test-time hot path): predict_by_feat computes it for
-    the kept predictions, equal to corner_ground_depth of their centres and
-    keypoints, and NaN where a bottom corner's ray misses the plane."""
+def _predict_and_capture_head_inputs():
+    """``(head, results, outs, metas, ground_map)`` of a keypoint model's prediction
+    on fake frames: the inputs its ``predict_by_feat`` was called with (the head's
+    method restored afterwards)."""
     model = _keypoint_model(depth_from_corners=False)
     head = model.bbox_head
     head.test_cfg.update(score_thr=0.0, max_per_img=10)  # an untrained model's scores
@@ -710,9 +709,20 @@ def test_reported_corner_depth_is_computed_for_kept_predictions_only():
         return orig(outs, metas, rescale=rescale, ground_map=ground_map)
 
     head.predict_by_feat = spy
-    with torch.no_grad():
-        res = model.predict(data['inputs'], data['data_samples'])
-    outs, metas, gmap = seen['outs'], seen['metas'], seen['ground_map']
+    try:
+        with torch.no_grad():
+            res = model.predict(data['inputs'], data['data_samples'])
+    finally:
+        del head.predict_by_feat  # the class's method again
+    return head, res, seen['outs'], seen['metas'], seen['ground_map']
+
+
+def test_reported_corner_depth_is_computed_for_kept_predictions_only():
+    """Without depth_from_corners the corners' candidate is not computed for every
+    query and dense cell (the test-time hot path): predict_by_feat computes it for
+    the kept predictions, equal to corner_ground_depth of their centres and
+    keypoints, and NaN where a bottom corner's ray misses the plane."""
+    head, res, outs, metas, gmap = _predict_and_capture_head_inputs()
     assert 'depth_corners' not in outs and 'kpt' in outs and gmap is not None
     with torch.no_grad():
         full, ok = head.corner_ground_depth(outs['center'][None], outs['kpt'][None],
@@ -742,23 +752,8 @@ def test_depth_output_places_the_boxes_at_the_chosen_candidate():
     candidate's rays miss the plane), moved along the ray of its projected centre;
     the boxes, scores, sizes and observation angles are otherwise the fused output's.
     An unknown value, or a candidate the head does not have, is refused."""
-    model = _keypoint_model(depth_from_corners=False)
-    head = model.bbox_head
-    head.test_cfg.update(score_thr=0.0, max_per_img=10)  # an untrained model's scores
-    batch = make_fake_batch(2, HW, num_objects=(3, 1), seed=3)
-    model.eval()
-    data = model.data_preprocessor(copy.deepcopy(batch), False)
-    seen = {}
+    head, _, outs, metas, gmap = _predict_and_capture_head_inputs()
     orig = head.predict_by_feat
-
-    def spy(outs, metas, rescale=True, ground_map=None):
-        seen.update(outs=outs, metas=metas, ground_map=ground_map)
-        return orig(outs, metas, rescale=rescale, ground_map=ground_map)
-
-    head.predict_by_feat = spy
-    with torch.no_grad():
-        model.predict(data['inputs'], data['data_samples'])
-    outs, metas, gmap = seen['outs'], seen['metas'], seen['ground_map']
     # one query whose bottom corners point above the horizon: no corners candidate
     outs = {k: v.clone() for k, v in outs.items()}
     fused, _ = orig(outs, metas, ground_map=gmap)
