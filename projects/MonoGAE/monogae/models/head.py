@@ -118,10 +118,10 @@ def threshold_scores(instances) -> Tensor:
     probability of an object), else ``scores_3d``."""
     return instances.cls_scores if 'cls_scores' in instances else instances.scores_3d
 
-# KITTI-style mean sizes (l, h, w) in metres
 # test_cfg.depth_output: the depth of the output boxes (MonoGAEHead)
 DEPTH_OUTPUTS = ('fused', 'corners', 'ground', 'direct')
 
+# KITTI-style mean sizes (l, h, w) in metres
 _DEFAULT_MEAN_SIZE = {
     'Car': (3.88, 1.53, 1.63), 'Van': (5.08, 2.21, 1.90), 'Truck': (10.1, 3.25, 2.59),
     'Big_Vehicle': (9.0, 3.0, 2.5), 'Bus': (11.0, 3.2, 2.7),
@@ -886,6 +886,7 @@ class MonoGAEHead(BaseModule):
         """
         max_per_img = int(self.test_cfg.get('max_per_img', 50))
         score_thr = float(self.test_cfg.get('score_thr', 0.0))
+        depth_output = self.test_cfg.get('depth_output', 'fused')
         res3d, res2d = [], []
         bsz, nq, k = outs['cls'].shape
         for b in range(bsz):
@@ -906,10 +907,12 @@ class MonoGAEHead(BaseModule):
             if 'quality' in outs and self.test_cfg.get('quality_score', True):
                 scores = scores * outs['quality'][b, q].sigmoid()
             center, lrtb = outs['center'][b, q], outs['lrtb'][b, q]
-            candidates = self._depth_candidates(outs, b, q, meta, ground_map)
             depth = outs['depth'][b, q]
-            depth_output = self.test_cfg.get('depth_output', 'fused')
+            # the candidates of the top-k queries only when one of them places the
+            # boxes; otherwise of the predictions NMS keeps (below)
+            candidates = None
             if depth_output != 'fused':
+                candidates = self._depth_candidates(outs, b, q, meta, ground_map)
                 cand = candidates[f'depth_{depth_output}']
                 depth = torch.where(torch.isfinite(cand) & (cand > 0), cand, depth)
             dims = self.mean_size[labels] + outs['dim_res'][b, q]
@@ -931,7 +934,10 @@ class MonoGAEHead(BaseModule):
                 boxes3d, boxes2d, scores, labels, q, cls_scores = (
                     boxes3d[keep], boxes2d[keep], scores[keep], labels[keep], q[keep],
                     cls_scores[keep])
-                candidates = {n: v[keep] for n, v in candidates.items()}
+                if candidates is not None:
+                    candidates = {n: v[keep] for n, v in candidates.items()}
+            if candidates is None:
+                candidates = self._depth_candidates(outs, b, q, meta, ground_map)
             if rescale:
                 bboxes_3d, boxes2d = boxes_to_original(
                     boxes3d, boxes2d, bool(meta.get('flip', False)),
