@@ -145,6 +145,12 @@ def test_schedule_options_scale_each_scheduler_kind_to_the_run():
     cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
                                    'r18_synthetic_cosine.py'))
     assert demo.schedule_options(cfg.param_scheduler, 6)[1] == 'param_scheduler.0.T_max=6'
+    # a cooldown (a LinearLR that begins later) keeps its fraction of the run
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
+                                   'r18_synthetic_cooldown.py'))
+    assert demo.schedule_options(cfg.param_scheduler, 12) == [
+        'param_scheduler.0.end=12', 'param_scheduler.0.begin=9.6']
+    assert demo.schedule_options(cfg.param_scheduler, 150)[1] == 'param_scheduler.0.begin=120'
 
 
 def test_data_from_reuses_matching_data_and_refuses_other_settings(tmp_path):

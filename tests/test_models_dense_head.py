@@ -9,6 +9,7 @@ from mmdet3d.registry import MODELS
 from mmengine import Config
 
 import monogae.models  # noqa: F401
+from monogae.models.coder import wrap_angle
 from monogae.models.testing import (build_seeded, ground_branch_outputs, make_fake_batch,
                                      train_losses)
 
@@ -784,10 +785,8 @@ def test_depth_output_places_the_boxes_at_the_chosen_candidate():
             torch.testing.assert_close(m.bboxes_3d.dims, f.bboxes_3d.dims)
             alpha = lambda b: b.yaw - torch.atan2(b.gravity_center[:, 0],  # noqa: E731
                                                   b.gravity_center[:, 2])
-            torch.testing.assert_close(torch.remainder(alpha(m.bboxes_3d) -
-                                                       alpha(f.bboxes_3d) + 3.0, 6.2832),
-                                       torch.full_like(m.scores_3d, 3.0), atol=1e-3,
-                                       rtol=0)
+            torch.testing.assert_close(wrap_angle(alpha(m.bboxes_3d) - alpha(f.bboxes_3d)),
+                                       torch.zeros_like(m.scores_3d), atol=1e-3, rtol=0)
         if name == 'corners':
             k = (moved[0].query_index == q0).nonzero()[0, 0]
             assert not torch.isfinite(fused[0].depth_corners[k])

@@ -245,7 +245,8 @@ def loader_options(workers):
 def schedule_options(schedulers, epochs):
     """``--cfg-options`` scaling the config's first (epoch-based) scheduler to a run of
     ``epochs`` epochs: MultiStepLR decays once, at ``DECAY_AT`` of the run;
-    CosineAnnealingLR and LinearLR span the run.  Further schedulers (the
+    CosineAnnealingLR spans the run, LinearLR too (one that begins later, a cooldown,
+    keeps its fraction of the run: ``begin`` scaled with ``end``).  Further schedulers (the
     iteration-based warm-up) are kept."""
     first = schedulers[0] if isinstance(schedulers, (list, tuple)) else schedulers
     key = 'param_scheduler.0' if isinstance(schedulers, (list, tuple)) else \
@@ -256,7 +257,11 @@ def schedule_options(schedulers, epochs):
         opts.append(f'{key}.milestones=[{max(1, int(round(DECAY_AT * epochs)))}]')
     elif kind == 'CosineAnnealingLR':
         opts.append(f'{key}.T_max={epochs}')
-    elif kind != 'LinearLR':
+    elif kind == 'LinearLR':
+        begin, end = first.get('begin', 0), first.get('end')
+        if begin and end:  # a cooldown: it keeps its fraction of the run
+            opts.append(f'{key}.begin={begin / end * epochs:g}')
+    else:
         raise SystemExit(f'[demo] cannot scale a {kind!r} scheduler to {epochs} epochs '
                          '(MultiStepLR, CosineAnnealingLR, LinearLR)')
     return opts
