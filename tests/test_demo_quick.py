@@ -149,8 +149,8 @@ def test_schedule_options_scale_each_scheduler_kind_to_the_run():
     cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
                                    'r18_synthetic_cooldown.py'))
     assert demo.schedule_options(cfg.param_scheduler, 12) == [
-        'param_scheduler.0.end=12', 'param_scheduler.0.begin=9.6']
-    assert demo.schedule_options(cfg.param_scheduler, 150)[1] == 'param_scheduler.0.begin=120'
+        'param_scheduler.0.end=12', 'param_scheduler.0.begin=7.2']
+    assert demo.schedule_options(cfg.param_scheduler, 150)[1] == 'param_scheduler.0.begin=90'
 
 
 def test_data_from_reuses_matching_data_and_refuses_other_settings(tmp_path):
