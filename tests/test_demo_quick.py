@@ -151,6 +151,24 @@ def test_schedule_options_scale_each_scheduler_kind_to_the_run():
     assert demo.schedule_options(cfg.param_scheduler, 12) == [
         'param_scheduler.0.end=12', 'param_scheduler.0.begin=7.2']
     assert demo.schedule_options(cfg.param_scheduler, 150)[1] == 'param_scheduler.0.begin=90'
+    # ... and, built by mmengine for the main job (12 epochs of 200 iterations), keeps
+    # the learning rate until iteration 1440, then lowers it linearly to 1 % at the end
+    import torch
+    from mmengine.optim.scheduler import LinearLR
+    kw = {k: v for k, v in cfg.param_scheduler[0].items()
+          if k not in ('type', 'convert_to_iter_based')}
+    kw.update(begin=7.2, end=12)
+    opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    sched = LinearLR.build_iter_from_epoch(opt, epoch_length=200, **kw)
+    lrs = []
+    for _ in range(2400):
+        lrs.append(opt.param_groups[0]['lr'])
+        opt.step()
+        sched.step()
+    assert lrs[1440] == 1.0 and lrs[1441] < 1.0
+    # (mmengine's LinearLR reaches its end factor at the run's last iteration)
+    assert abs(lrs[1920] - (1 - 0.99 * 480 / 959)) < 1e-6
+    assert abs(lrs[-1] - 0.01) < 1e-6
 
 
 def test_data_from_reuses_matching_data_and_refuses_other_settings(tmp_path):
