@@ -3,9 +3,9 @@
 # instead of one step x0.1 at 90 % of the run ("warm-up, stable, decay").
 # tools/demo.py --epochs N keeps the cooldown's fraction of the run; another fraction:
 # --cfg-options param_scheduler.0.begin=9.6 (the last 20 % of 12 epochs).
-# Rows LC40 (three training seeds of the main job): Car AP3D 25.98 / 29.59 / 24.08
-# against the default's 27.48 / 23.93 / 24.60, flip TTA 31.75 / 35.43 / 33.52 against
-# 30.30 / 33.24 / 31.96: better with flip TTA in all three, without it in one; an option.
+# Rows LC40 (four training seeds of the main job): Car AP3D 25.98 / 29.59 / 24.08 / 22.86
+# against the default's 27.48 / 23.93 / 24.60 / 25.65 (mean 25.63 against 25.42; flip
+# TTA 33.12 against 32.49): equal within the spread between seeds; an option.
 _base_ = ['../monogae_r18_synthetic.py']
 max_epochs = 60
 cooldown = 0.4
