@@ -154,12 +154,10 @@ def test_schedule_options_scale_each_scheduler_kind_to_the_run():
     # ... and, built by mmengine for the main job (12 epochs of 200 iterations), keeps
     # the learning rate until iteration 1440, then lowers it linearly to 1 % at the end
     import torch
-    from mmengine.optim.scheduler import LinearLR
-    kw = {k: v for k, v in cfg.param_scheduler[0].items()
-          if k not in ('type', 'convert_to_iter_based')}
-    kw.update(begin=7.2, end=12)
+    from mmengine.registry import PARAM_SCHEDULERS
     opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
-    sched = LinearLR.build_iter_from_epoch(opt, epoch_length=200, **kw)
+    sched = PARAM_SCHEDULERS.build(dict(cfg.param_scheduler[0], begin=7.2, end=12,
+                                        epoch_length=200), default_args=dict(optimizer=opt))
     lrs = []
     for _ in range(2400):
         lrs.append(opt.param_groups[0]['lr'])
