@@ -975,3 +975,44 @@ def test_center_depth_grad_passes_a_share_of_the_ground_depth_gradient(scale):
     assert gdim is None or not gdim.any()
     with pytest.raises(ValueError, match='center_depth_grad'):
         _model(depth='denorm', seed=0).bbox_head.__class__(center_depth_grad=-1.0)
+
+
+@pytest.mark.parametrize('scale', [0.0, 0.5])
+def test_iou_center_grad_passes_a_share_of_the_iou_gradient_to_the_centre(scale):
+    """iou_center_grad = s: the 2D IoU loss (its box is centre -/+ lrtb) reaches the
+    projected centre s times (1: all, the default), the extents fully, the loss value
+    unchanged."""
+    head = _model().bbox_head
+    batch = make_fake_batch(2, HW, num_objects=(3, 2), seed=5)
+    gts = head._collect_gt(batch['data_samples'])
+    metas = [ds.metainfo for ds in batch['data_samples']]
+    b_idx = torch.tensor([0, 0, 1])
+    q_idx = torch.tensor([0, 2, 1])
+    g_idx = torch.tensor([0, 2, 1])
+
+    def run(s):
+        head.iou_center_grad = s
+        torch.manual_seed(0)
+        out = dict(cls=torch.zeros(2, 3, 3), center=torch.rand(2, 3, 2),
+                   lrtb=torch.rand(2, 3, 4) * 0.2 + 0.05, depth=torch.rand(2, 3) * 40 + 5,
+                   depth_log_var=torch.zeros(2, 3), dim_res=torch.zeros(2, 3, 3),
+                   angle_cls=torch.zeros(2, 3, head.num_angle_bins),
+                   angle_res=torch.zeros(2, 3, head.num_angle_bins))
+        if head.with_keypoints:
+            out['kpt'] = torch.zeros(2, 3, 16)
+        for k in ('center', 'lrtb'):
+            out[k].requires_grad_(True)
+        loss = head.loss_matched(out, b_idx, q_idx, g_idx, gts, metas)['loss_iou']
+        loss.backward()
+        gc = out['center'].grad  # None: detached from the loss
+        gc = torch.zeros_like(out['center']) if gc is None else gc.clone()
+        return loss.detach(), gc, out['lrtb'].grad.clone()
+
+    l1, gc1, gl1 = run(1.0)
+    assert gc1[b_idx, q_idx].abs().sum() > 0
+    ls, gcs, gls = run(scale)
+    assert torch.equal(ls, l1)
+    assert torch.allclose(gcs, scale * gc1)
+    assert torch.equal(gls, gl1)
+    with pytest.raises(ValueError, match='iou_center_grad'):
+        head.__class__(iou_center_grad=float('nan'))

@@ -195,6 +195,11 @@ class MonoGAEHead(BaseModule):
             ``s > 0`` passes ``s`` times the gradient (:func:`scale_grad`), so the depth
             losses, which weigh a centre error by what it costs in metres, also train
             the centre.  The height and the plane map stay detached.
+        iou_center_grad (float): the share of the 2D IoU loss's gradient that reaches
+            the projected centre (the 2D box is ``centre -/+ (l, r, t, b)``).  1: all
+            (MonoDETR); 0: the IoU loss trains the extents only and the centre learns
+            from its own loss alone (an option; docs/learning.md, twenty-first
+            session).
         with_quality (bool): a quality branch per decoder layer predicts the 3D IoU of
             each query's decoded box with its matched object (:meth:`matched_iou_3d`,
             the target detached; ``loss_quality``, a sigmoid cross-entropy with the
@@ -238,6 +243,7 @@ class MonoGAEHead(BaseModule):
                  depth_from_corners: bool = False,
                  center_depth_weighting: Optional[Sequence[float]] = None,
                  center_depth_grad: float = 0.0,
+                 iou_center_grad: float = 1.0,
                  with_quality: bool = False,
                  loss_quality: dict = dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True,
                                            loss_weight=1.0),
@@ -284,6 +290,10 @@ class MonoGAEHead(BaseModule):
         if not (math.isfinite(self.center_depth_grad) and self.center_depth_grad >= 0):
             raise ValueError(f'center_depth_grad must be finite and >= 0, got '
                              f'{center_depth_grad!r}')
+        self.iou_center_grad = float(iou_center_grad)
+        if not (math.isfinite(self.iou_center_grad) and self.iou_center_grad >= 0):
+            raise ValueError(f'iou_center_grad must be finite and >= 0, got '
+                             f'{iou_center_grad!r}')
         self.with_quality = bool(with_quality)
         self.train_cfg = dict(train_cfg or {})
         self.test_cfg = dict(test_cfg or {})
@@ -724,7 +734,8 @@ class MonoGAEHead(BaseModule):
         wh = torch.stack([layer_out['cls'].new_tensor(
             [float(metas[b]['img_shape'][1]), float(metas[b]['img_shape'][0])])
             for b in range(bsz)])
-        pred_xyxy = center_lrtb_to_xyxy(sel['center'], sel['lrtb'], wh[b_idx])
+        pred_xyxy = center_lrtb_to_xyxy(scale_grad(sel['center'], self.iou_center_grad),
+                                        sel['lrtb'], wh[b_idx])
         losses['loss_iou'] = self.loss_iou(pred_xyxy, tgt['bboxes_2d'], avg_factor=num_pos)
         dims = self.mean_size[tgt['labels']] + sel['dim_res']
         losses['loss_dim'] = self.loss_dim(dims, tgt['dims'], avg_factor=num_pos)
