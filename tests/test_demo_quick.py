@@ -476,3 +476,19 @@ def test_main_job_config_has_one_predictor_block_and_the_base_two():
                                     'monogae_r18_small.py'))
     assert len(MODELS.build(main.model).ground_module.predictor) == 1
     assert len(MODELS.build(base.model).ground_module.predictor) == 2
+
+
+def test_freeze_bn_experiment_config_builds_its_hook():
+    """The frozen-BatchNorm variant is the small config plus a FreezeBNHook from the
+    epoch of the main job's learning-rate decay (11, 0-based, of 12)."""
+    from mmdet3d.registry import HOOKS
+    from mmengine.config import Config
+
+    import monogae  # noqa: F401
+    base = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py'))
+    cfg = Config.fromfile(osp.join(ROOT, 'configs', 'experiments',
+                                   'r18_synthetic_freeze_bn.py'))
+    assert cfg.model == base.model
+    hooks = [HOOKS.build(h) for h in cfg.custom_hooks]
+    assert [type(h).__name__ for h in hooks] == ['FreezeBNHook']
+    assert hooks[0].begin_epoch == 11 and hooks[0].num_samples == 400

@@ -192,3 +192,49 @@ def test_the_saved_checkpoint_holds_the_recomputed_statistics(tmp_path):
     want = torch.stack([b.mean(dim=(0, 2, 3)) for b in batches]).mean(0)
     torch.testing.assert_close(got, want)
     assert int(ckpt['state_dict']['bn.num_batches_tracked']) == 2
+
+
+def test_freeze_bn_hook_recomputes_then_keeps_the_statistics():
+    """FreezeBNHook: before epoch begin_epoch the model trains as usual; at its start
+    the statistics become the average over num_samples training frames, and from then
+    on every BatchNorm layer stays in eval mode (re-applied before each iteration, as
+    the loop puts the model back into training mode), so training no longer moves the
+    statistics; the other modules keep their mode."""
+    from monogae.engine import FreezeBNHook
+    net = _Net()
+    runner = _Runner(net, _Loader(_batches(4)), max_epochs=4, val_interval=2)
+    hook = HOOKS.build(dict(type='FreezeBNHook', begin_epoch=2, num_samples=3))
+    for epoch in range(4):
+        runner.epoch = epoch
+        hook.before_train_epoch(runner)
+        net.train()  # what the training loop does after before_train_epoch
+        hook.before_train_iter(runner, 0)
+        if epoch < 2:
+            assert net.bn.training and not net.drop_modes
+            continue
+        assert not net.bn.training and net.drop.training and net.training
+        if epoch == 2:
+            # 3 samples in batches of 2: the first 2 batches
+            want = torch.stack([b.mean(dim=(0, 2, 3)) for b in _batches(2)]).mean(0)
+            torch.testing.assert_close(net.bn.running_mean, want)
+            frozen = net.bn.running_mean.clone()
+        net.bn(_batches(1, seed=9)[0] * 5 + 3)  # a training forward
+        assert torch.equal(net.bn.running_mean, frozen)
+    assert len(net.drop_modes) == 2  # one recomputation only
+    with pytest.raises(ValueError, match='begin_epoch'):
+        FreezeBNHook(begin_epoch=-1)
+    with pytest.raises(ValueError, match='num_samples'):
+        FreezeBNHook(begin_epoch=1, num_samples=0)
+
+
+def test_freeze_bn_hook_resumed_after_its_epoch_freezes_without_recomputing():
+    net = _Net()
+    net.bn.running_mean.fill_(4.0)
+    runner = _Runner(net, _Loader(_batches(2)), max_epochs=4, val_interval=2)
+    hook = HOOKS.build(dict(type='FreezeBNHook', begin_epoch=1, num_samples=2))
+    runner.epoch = 3  # resumed in epoch 4
+    hook.before_train_epoch(runner)
+    net.train()
+    hook.before_train_iter(runner, 0)
+    assert not net.bn.training and torch.all(net.bn.running_mean == 4.0)
+    assert not net.drop_modes

@@ -3,8 +3,8 @@
 See docs/reliability.md for what each piece guarantees and how it is tested.
 """
 from .atomic_io import atomic_local_backend_writes, atomic_write_bytes
-from .hooks import (DistLossMeanHook, NonFiniteLossHook, PreciseBNHook, ProgressiveResizeHook,
-                    RNGStateHook, get_rng_state, set_rng_state, update_bn_stats)
+from .hooks import (DistLossMeanHook, FreezeBNHook, NonFiniteLossHook, PreciseBNHook,
+                    ProgressiveResizeHook, RNGStateHook, get_rng_state, set_rng_state, update_bn_stats)
 from .loops import (EpochSampler, ReliableDataset, ReliableEpochBasedTrainLoop, SeededIndex,
                     request_stop, sample_seed, seeded_rng, stop_on_signals)
 from .memory import MemoryMonitorHook, process_memory_kib
@@ -15,7 +15,8 @@ from .runtime import (check_checkpoint, find_resumable_checkpoint, load_run_conf
 from . import testing  # noqa: F401  (registers SelfKillHook for the crash tests)
 
 __all__ = [
-    'NonFiniteLossHook', 'PreciseBNHook', 'ProgressiveResizeHook', 'update_bn_stats',
+    'FreezeBNHook', 'NonFiniteLossHook', 'PreciseBNHook', 'ProgressiveResizeHook',
+    'update_bn_stats',
     'RNGStateHook', 'DistLossMeanHook', 'get_rng_state',
     'set_rng_state', 'atomic_local_backend_writes', 'atomic_write_bytes',
     'ReliableEpochBasedTrainLoop', 'ReliableDataset', 'EpochSampler', 'SeededIndex',

@@ -360,3 +360,68 @@ class PreciseBNHook(Hook):
             runner.logger.info(f'PreciseBNHook: epoch {runner.epoch + 1}: BatchNorm '
                                f'statistics of {len(_bn_layers(model))} layers averaged '
                                f'over {n} batches')
+
+
+@HOOKS.register_module()
+class FreezeBNHook(Hook):
+    """From a training epoch on, train with the BatchNorm statistics that the test uses.
+
+    In training mode a BatchNorm layer normalises with the statistics of its batch (2
+    frames in the small config: noisy, above all on the coarse levels), at test time
+    with its running statistics: the network is tested on a normalisation it never
+    trained with.  At the start of epoch ``begin_epoch`` (0-based, as
+    ``runner.epoch``) this hook recomputes the running statistics over
+    ``num_samples`` training frames under the current weights (precise BN,
+    :func:`update_bn_stats`) and from then on keeps every BatchNorm layer in eval mode
+    for the rest of training (re-applied before each iteration: the training loop
+    puts the model back into training mode every epoch and after each validation).
+    The affine weights still train.  Resumed after ``begin_epoch``, it freezes the
+    checkpoint's statistics without recomputing them.
+
+    Args:
+        begin_epoch: the first epoch trained with frozen statistics (for the main job,
+            the epoch of the learning-rate decay).
+        num_samples: training frames for the statistics (whole batches).
+    """
+    priority = 'ABOVE_NORMAL'
+
+    def __init__(self, begin_epoch: int, num_samples: int = 400):
+        if int(begin_epoch) < 0:
+            raise ValueError(f'FreezeBNHook: begin_epoch must be >= 0, got {begin_epoch}')
+        if int(num_samples) <= 0:
+            raise ValueError(f'FreezeBNHook: num_samples must be > 0, got {num_samples}')
+        self.begin_epoch = int(begin_epoch)
+        self.num_samples = int(num_samples)
+        self._frozen = False
+
+    @staticmethod
+    def _model(runner):
+        from mmengine.model import is_model_wrapper
+        return runner.model.module if is_model_wrapper(runner.model) else runner.model
+
+    def before_train_epoch(self, runner):
+        if self._frozen or runner.epoch < self.begin_epoch:
+            return
+        model = self._model(runner)
+        if runner.epoch == self.begin_epoch:
+            loader = runner.train_dataloader
+            per_batch = max(1, int(getattr(loader, 'batch_size', None) or 1))
+            n = update_bn_stats(model, loader, -(-self.num_samples // per_batch))
+            if n == 0:
+                runner.logger.warning(
+                    f'FreezeBNHook: epoch {runner.epoch + 1}: no usable training batch; '
+                    'the running BatchNorm statistics are frozen as they are')
+            else:
+                runner.logger.info(f'FreezeBNHook: epoch {runner.epoch + 1}: BatchNorm '
+                                   f'statistics of {len(_bn_layers(model))} layers '
+                                   f'averaged over {n} batches')
+        runner.logger.info(f'FreezeBNHook: BatchNorm layers in eval mode from epoch '
+                           f'{runner.epoch + 1} on')
+        self._frozen = True
+
+    def before_train_iter(self, runner, batch_idx, data_batch=None):
+        if not self._frozen:
+            return
+        for m in _bn_layers(self._model(runner)):
+            if m.training:
+                m.eval()
