@@ -7,6 +7,7 @@ from .hooks import (DistLossMeanHook, FreezeBNHook, NonFiniteLossHook, PreciseBN
                     ProgressiveResizeHook, RNGStateHook, get_rng_state, set_rng_state, update_bn_stats)
 from .loops import (EpochSampler, ReliableDataset, ReliableEpochBasedTrainLoop, SeededIndex,
                     request_stop, sample_seed, seeded_rng, stop_on_signals)
+from .loss_balance import loss_family, loss_gradient_norms
 from .memory import MemoryMonitorHook, process_memory_kib
 from .optim import SkipNonFiniteOptimWrapper
 from .sync_bn import CPUSyncBatchNorm, CPUSyncBNDistributedDataParallel, convert_cpu_sync_bn
@@ -16,7 +17,7 @@ from . import testing  # noqa: F401  (registers SelfKillHook for the crash tests
 
 __all__ = [
     'FreezeBNHook', 'NonFiniteLossHook', 'PreciseBNHook', 'ProgressiveResizeHook',
-    'update_bn_stats',
+    'update_bn_stats', 'loss_family', 'loss_gradient_norms',
     'RNGStateHook', 'DistLossMeanHook', 'get_rng_state',
     'set_rng_state', 'atomic_local_backend_writes', 'atomic_write_bytes',
     'ReliableEpochBasedTrainLoop', 'ReliableDataset', 'EpochSampler', 'SeededIndex',
