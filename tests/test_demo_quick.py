@@ -492,3 +492,18 @@ def test_freeze_bn_experiment_config_builds_its_hook():
     hooks = [HOOKS.build(h) for h in cfg.custom_hooks]
     assert [type(h).__name__ for h in hooks] == ['FreezeBNHook']
     assert hooks[0].begin_epoch == 11 and hooks[0].num_samples == 400
+
+
+def test_main_job_config_weighs_the_projected_centre_x10():
+    """The main job's small config weighs the projected centre's L1 by 50 (the paper
+    config: 5), which both heads use (the dense head takes the decoder head's losses);
+    built, the head holds that weight."""
+    from mmengine.config import Config
+
+    import monogae  # noqa: F401
+    from mmdet3d.registry import MODELS
+    main = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py'))
+    paper = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r50.py'))
+    assert paper.model.bbox_head.loss_center.loss_weight == 5.0
+    head = MODELS.build(main.model).bbox_head
+    assert head.loss_center.loss_weight == 50.0
