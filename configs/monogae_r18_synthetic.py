@@ -28,14 +28,15 @@ model = dict(
                    # (docs/learning.md, row E)
                    loss_angle=dict(type='MultiBinAngleLoss', num_bins=12, loss_weight=4.0),
                    loss_dim=dict(type='mmdet.L1Loss', loss_weight=4.0),
-                   # the projected centre's L1 x10 (paper: 5), in both heads: at 5 its
+                   # the projected centre's L1 x30 (paper: 5), in both heads: at 5 its
                    # gradient on the backbone was 1 % of the size's and the heading's
                    # (tools/loss_balance.py), the trunk learned little for the centre
                    # that the ground-plane depth follows (docs/learning.md, twenty-first
-                   # session, rows C50: Car AP3D 27.48 / 23.93 / 24.60 / 25.65 -> 28.96 /
-                   # 25.26 / 24.30 / 27.19 for four training seeds, boxes at 3D IoU
-                   # >= 0.5 up on all four, |du| 2.35 -> 2.0 px at 30-60 m)
-                   loss_center=dict(type='mmdet.L1Loss', loss_weight=50.0)),
+                   # session: x10, rows C50: Car AP3D 27.48 / 23.93 / 24.60 / 25.65 ->
+                   # 28.96 / 25.26 / 24.30 / 27.19 for four training seeds; x30, rows
+                   # C150: 27.78 / 33.68 for seeds 0 / 1, flip TTA 36.71 / 36.37, Cars
+                   # at 3D IoU >= 0.5 237 / 228 -> 257 / 268, centre 3.0 -> 2.3 px)
+                   loss_center=dict(type='mmdet.L1Loss', loss_weight=150.0)),
     # dense supervision of the encoder's stride-8 tokens + top-k query selection
     # (docs/learning.md: the decisive change for short schedules), its predictions
     # made on the stride-4 grid: the stride-8 tokens upsampled and added to a

@@ -494,8 +494,8 @@ def test_freeze_bn_experiment_config_builds_its_hook():
     assert hooks[0].begin_epoch == 11 and hooks[0].num_samples == 400
 
 
-def test_main_job_config_weighs_the_projected_centre_x10():
-    """The main job's small config weighs the projected centre's L1 by 50 (the paper
+def test_main_job_config_weighs_the_projected_centre_x30():
+    """The main job's small config weighs the projected centre's L1 by 150 (the paper
     config: 5), which both heads use (the dense head takes the decoder head's losses);
     built, the head holds that weight."""
     from mmengine.config import Config
@@ -506,4 +506,4 @@ def test_main_job_config_weighs_the_projected_centre_x10():
     paper = Config.fromfile(osp.join(ROOT, 'configs', 'monogae_r50.py'))
     assert paper.model.bbox_head.loss_center.loss_weight == 5.0
     head = MODELS.build(main.model).bbox_head
-    assert head.loss_center.loss_weight == 50.0
+    assert head.loss_center.loss_weight == 150.0
