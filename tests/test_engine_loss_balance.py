@@ -72,18 +72,8 @@ def test_cli_on_a_tiny_dataset(tmp_path, capsys):
     import importlib.util
     import json
 
-    from mmdet3d.registry import MODELS
-    from mmdet3d.utils import register_all_modules
-
-    from monogae.engine.testing import make_tiny_dair, tiny_train_config
-    root = make_tiny_dair(str(tmp_path / 'data'), frames=2, val_frames=1)
-    cfg = tiny_train_config(root, str(tmp_path / 'wd'))
-    config = str(tmp_path / 'cfg.py')
-    cfg.dump(config)
-    register_all_modules(init_default_scope=True)
-    torch.manual_seed(0)
-    ckpt = str(tmp_path / 'm.pth')
-    torch.save({'state_dict': MODELS.build(cfg.model).state_dict()}, ckpt)
+    from monogae.engine.testing import tiny_config_and_checkpoint
+    config, ckpt = tiny_config_and_checkpoint(str(tmp_path), frames=2, val_frames=1)
     spec = importlib.util.spec_from_file_location(
         'tool_loss_balance', osp.join(ROOT, 'tools', 'loss_balance.py'))
     tool = importlib.util.module_from_spec(spec)

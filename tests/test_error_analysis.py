@@ -532,21 +532,9 @@ def _load_tool():
 @pytest.fixture(scope='module')
 def tiny_run(tmp_path_factory):
     """A 2-frame synthetic val split, the shrunk small config and a random model."""
-    import torch
-    from mmdet3d.registry import MODELS
-    from mmdet3d.utils import register_all_modules
-
-    from monogae.engine.testing import make_tiny_dair, tiny_train_config
+    from monogae.engine.testing import tiny_config_and_checkpoint
     tmp = tmp_path_factory.mktemp('ea_cli')
-    root = make_tiny_dair(str(tmp / 'data'), frames=1, val_frames=2)
-    cfg = tiny_train_config(root, str(tmp / 'wd'))
-    config = str(tmp / 'cfg.py')
-    cfg.dump(config)
-    register_all_modules(init_default_scope=True)
-    torch.manual_seed(0)
-    model = MODELS.build(cfg.model)
-    ckpt = str(tmp / 'random.pth')
-    torch.save({'state_dict': model.state_dict()}, ckpt)
+    config, ckpt = tiny_config_and_checkpoint(str(tmp), frames=1, val_frames=2)
     return tmp, config, ckpt
 
 

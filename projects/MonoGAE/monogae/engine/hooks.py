@@ -300,6 +300,21 @@ def update_bn_stats(model, batches, num_batches: int) -> int:
     return n if finite else 0
 
 
+def _recompute_bn_stats(runner, model, num_samples: int, hook: str, kept: str) -> int:
+    """:func:`update_bn_stats` over ``num_samples`` frames of the runner's training
+    loader (rounded up to whole batches of its ``batch_size``), logged as ``hook``'s:
+    the layers and batches, or ``kept`` as a warning when nothing was usable."""
+    loader = runner.train_dataloader
+    per_batch = max(1, int(getattr(loader, 'batch_size', None) or 1))
+    n = update_bn_stats(model, loader, -(-int(num_samples) // per_batch))
+    if n == 0:
+        runner.logger.warning(f'{hook}: epoch {runner.epoch + 1}: {kept}')
+    else:
+        runner.logger.info(f'{hook}: epoch {runner.epoch + 1}: BatchNorm statistics of '
+                           f'{len(_bn_layers(model))} layers averaged over {n} batches')
+    return n
+
+
 @HOOKS.register_module()
 class PreciseBNHook(Hook):
     """Recompute the BatchNorm statistics over training batches before they are used.
@@ -348,18 +363,9 @@ class PreciseBNHook(Hook):
             return
         from mmengine.model import is_model_wrapper
         model = runner.model.module if is_model_wrapper(runner.model) else runner.model
-        loader = runner.train_dataloader
-        per_batch = max(1, int(getattr(loader, 'batch_size', None) or 1))
-        num_batches = -(-self.num_samples // per_batch)
-        n = update_bn_stats(model, loader, num_batches)
-        if n == 0:
-            runner.logger.warning(
-                f'PreciseBNHook: epoch {runner.epoch + 1}: BatchNorm statistics kept '
-                '(no training batch, or the new statistics were not finite)')
-        else:
-            runner.logger.info(f'PreciseBNHook: epoch {runner.epoch + 1}: BatchNorm '
-                               f'statistics of {len(_bn_layers(model))} layers averaged '
-                               f'over {n} batches')
+        _recompute_bn_stats(runner, model, self.num_samples, 'PreciseBNHook',
+                            'BatchNorm statistics kept (no training batch, or the new '
+                            'statistics were not finite)')
 
 
 @HOOKS.register_module()
@@ -404,17 +410,9 @@ class FreezeBNHook(Hook):
             return
         model = self._model(runner)
         if runner.epoch == self.begin_epoch:
-            loader = runner.train_dataloader
-            per_batch = max(1, int(getattr(loader, 'batch_size', None) or 1))
-            n = update_bn_stats(model, loader, -(-self.num_samples // per_batch))
-            if n == 0:
-                runner.logger.warning(
-                    f'FreezeBNHook: epoch {runner.epoch + 1}: no usable training batch; '
-                    'the running BatchNorm statistics are frozen as they are')
-            else:
-                runner.logger.info(f'FreezeBNHook: epoch {runner.epoch + 1}: BatchNorm '
-                                   f'statistics of {len(_bn_layers(model))} layers '
-                                   f'averaged over {n} batches')
+            _recompute_bn_stats(runner, model, self.num_samples, 'FreezeBNHook',
+                                'no usable training batch; the running BatchNorm '
+                                'statistics are frozen as they are')
         runner.logger.info(f'FreezeBNHook: BatchNorm layers in eval mode from epoch '
                            f'{runner.epoch + 1} on')
         self._frozen = True

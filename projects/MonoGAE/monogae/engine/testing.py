@@ -5,6 +5,8 @@
   (input 160x96, 10 queries, one block each, batch 2, no workers) so that one training
   iteration takes well under a second on a CPU core; every data path points at the
   given data root.
+* :func:`tiny_config_and_checkpoint` writes such a config file and a randomly
+  initialised checkpoint of its model (for the tools' end-to-end tests).
 * :class:`SelfKillHook` sends SIGKILL to its own process at a chosen iteration, or
   while a checkpoint is being written, to simulate a crash (power loss, OOM killer).
 """
@@ -19,7 +21,8 @@ from mmdet3d.registry import HOOKS
 REPO_ROOT = osp.abspath(osp.join(osp.dirname(__file__), '..', '..', '..', '..'))
 SMALL_CONFIG = osp.join(REPO_ROOT, 'configs', 'monogae_r18_synthetic.py')
 
-__all__ = ['make_tiny_dair', 'tiny_train_config', 'SelfKillHook',
+__all__ = ['make_tiny_dair', 'tiny_train_config', 'tiny_config_and_checkpoint',
+           'SelfKillHook',
            'REPO_ROOT', 'SMALL_CONFIG']
 
 
@@ -97,6 +100,28 @@ def tiny_train_config(data_root: str, work_dir: str, max_epochs: int = 2,
         cfg.merge_from_dict(extra)
     return cfg
 
+
+
+def tiny_config_and_checkpoint(tmp_dir: str, frames: int = 1, val_frames: int = 2,
+                               seed: int = 0):
+    """A tiny synthetic data set under ``tmp_dir/data``, the shrunk small config dumped
+    to ``tmp_dir/cfg.py`` (its work dir ``tmp_dir/wd``) and a checkpoint of its model
+    at random initialisation (``torch.manual_seed(seed)``) at ``tmp_dir/random.pth``.
+
+    Returns ``(config_path, checkpoint_path)``."""
+    import torch
+    from mmdet3d.registry import MODELS
+    from mmdet3d.utils import register_all_modules
+    root = make_tiny_dair(osp.join(tmp_dir, 'data'), frames=frames, val_frames=val_frames)
+    cfg = tiny_train_config(root, osp.join(tmp_dir, 'wd'))
+    config = osp.join(tmp_dir, 'cfg.py')
+    cfg.dump(config)
+    register_all_modules(init_default_scope=True)
+    torch.manual_seed(seed)
+    model = MODELS.build(cfg.model)
+    ckpt = osp.join(tmp_dir, 'random.pth')
+    torch.save({'state_dict': model.state_dict()}, ckpt)
+    return config, ckpt
 
 @HOOKS.register_module()
 class SelfKillHook(Hook):
