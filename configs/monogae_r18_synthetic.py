@@ -34,8 +34,8 @@ model = dict(
                    # that the ground-plane depth follows (docs/learning.md, twenty-first
                    # session: x10, rows C50: Car AP3D 27.48 / 23.93 / 24.60 / 25.65 ->
                    # 28.96 / 25.26 / 24.30 / 27.19 for four training seeds; x30, rows
-                   # C150: 27.78 / 33.68 for seeds 0 / 1, flip TTA 36.71 / 36.37, Cars
-                   # at 3D IoU >= 0.5 237 / 228 -> 257 / 268, centre 3.0 -> 2.3 px)
+                   # C150: 27.78 / 33.68 / 30.32 / 30.55, mean 30.58, flip TTA mean
+                   # 32.49 -> 37.27, Cars at 3D IoU >= 0.5 up on all four seeds)
                    loss_center=dict(type='mmdet.L1Loss', loss_weight=150.0)),
     # dense supervision of the encoder's stride-8 tokens + top-k query selection
     # (docs/learning.md: the decisive change for short schedules), its predictions
