@@ -300,6 +300,12 @@ def update_bn_stats(model, batches, num_batches: int) -> int:
     return n if finite else 0
 
 
+def _unwrapped_model(runner):
+    """The runner's model without its DDP-style wrapper."""
+    from mmengine.model import is_model_wrapper
+    return runner.model.module if is_model_wrapper(runner.model) else runner.model
+
+
 def _recompute_bn_stats(runner, model, num_samples: int, hook: str, kept: str) -> int:
     """:func:`update_bn_stats` over ``num_samples`` frames of the runner's training
     loader (rounded up to whole batches of its ``batch_size``), logged as ``hook``'s:
@@ -361,8 +367,7 @@ class PreciseBNHook(Hook):
     def after_train_epoch(self, runner):
         if not self._due(runner):
             return
-        from mmengine.model import is_model_wrapper
-        model = runner.model.module if is_model_wrapper(runner.model) else runner.model
+        model = _unwrapped_model(runner)
         _recompute_bn_stats(runner, model, self.num_samples, 'PreciseBNHook',
                             'BatchNorm statistics kept (no training batch, or the new '
                             'statistics were not finite)')
@@ -398,28 +403,21 @@ class FreezeBNHook(Hook):
             raise ValueError(f'FreezeBNHook: num_samples must be > 0, got {num_samples}')
         self.begin_epoch = int(begin_epoch)
         self.num_samples = int(num_samples)
-        self._frozen = False
-
-    @staticmethod
-    def _model(runner):
-        from mmengine.model import is_model_wrapper
-        return runner.model.module if is_model_wrapper(runner.model) else runner.model
+        self._frozen_bns = None  # the BatchNorm layers kept in eval mode, once frozen
 
     def before_train_epoch(self, runner):
-        if self._frozen or runner.epoch < self.begin_epoch:
+        if self._frozen_bns is not None or runner.epoch < self.begin_epoch:
             return
-        model = self._model(runner)
+        model = _unwrapped_model(runner)
         if runner.epoch == self.begin_epoch:
             _recompute_bn_stats(runner, model, self.num_samples, 'FreezeBNHook',
                                 'no usable training batch; the running BatchNorm '
                                 'statistics are frozen as they are')
         runner.logger.info(f'FreezeBNHook: BatchNorm layers in eval mode from epoch '
                            f'{runner.epoch + 1} on')
-        self._frozen = True
+        self._frozen_bns = _bn_layers(model)
 
     def before_train_iter(self, runner, batch_idx, data_batch=None):
-        if not self._frozen:
-            return
-        for m in _bn_layers(self._model(runner)):
+        for m in self._frozen_bns or ():
             if m.training:
                 m.eval()

@@ -56,6 +56,7 @@ def loss_gradient_norms(model: torch.nn.Module, batches: Iterable, num_batches: 
     params = {k: v for k, v in params.items() if v}
     if not params:
         raise ValueError(f'loss_gradient_norms: the model has none of the modules {modules}')
+    flat = [p for ps in params.values() for p in ps]
     param_names = set(dict(model.named_parameters()))
     buffers = {k: v.clone() for k, v in model.state_dict().items()
                if k not in param_names}
@@ -81,11 +82,13 @@ def loss_gradient_norms(model: torch.nn.Module, batches: Iterable, num_batches: 
                 families[fam] = families[fam] + value.sum() if fam in families \
                     else value.sum()
             for fam, value in families.items():
+                # one backward pass per family over all the measured parameters
+                grads = iter(torch.autograd.grad(value, flat, retain_graph=True,
+                                                 allow_unused=True))
                 total = 0.0
                 for name, ps in params.items():
-                    grads = torch.autograd.grad(value, ps, retain_graph=True,
-                                                allow_unused=True)
-                    sq = sum(float((g.double() ** 2).sum()) for g in grads if g is not None)
+                    sq = sum(float((g.double() ** 2).sum())
+                             for g in (next(grads) for _ in ps) if g is not None)
                     sums[fam][name] += sq ** 0.5
                     total += sq
                 sums[fam]['total'] += total ** 0.5
