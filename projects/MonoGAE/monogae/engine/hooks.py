@@ -306,10 +306,12 @@ def _unwrapped_model(runner):
     return runner.model.module if is_model_wrapper(runner.model) else runner.model
 
 
-def _recompute_bn_stats(runner, model, num_samples: int, hook: str, kept: str) -> int:
-    """:func:`update_bn_stats` over ``num_samples`` frames of the runner's training
-    loader (rounded up to whole batches of its ``batch_size``), logged as ``hook``'s:
-    the layers and batches, or ``kept`` as a warning when nothing was usable."""
+def _recompute_bn_stats(runner, num_samples: int, hook: str, kept: str) -> int:
+    """:func:`update_bn_stats` of the runner's (unwrapped) model over ``num_samples``
+    frames of its training loader (rounded up to whole batches of its ``batch_size``),
+    logged as ``hook``'s: the layers and batches, or ``kept`` as a warning when nothing
+    was usable."""
+    model = _unwrapped_model(runner)
     loader = runner.train_dataloader
     per_batch = max(1, int(getattr(loader, 'batch_size', None) or 1))
     n = update_bn_stats(model, loader, -(-int(num_samples) // per_batch))
@@ -367,8 +369,7 @@ class PreciseBNHook(Hook):
     def after_train_epoch(self, runner):
         if not self._due(runner):
             return
-        model = _unwrapped_model(runner)
-        _recompute_bn_stats(runner, model, self.num_samples, 'PreciseBNHook',
+        _recompute_bn_stats(runner, self.num_samples, 'PreciseBNHook',
                             'BatchNorm statistics kept (no training batch, or the new '
                             'statistics were not finite)')
 
@@ -410,7 +411,7 @@ class FreezeBNHook(Hook):
             return
         model = _unwrapped_model(runner)
         if runner.epoch == self.begin_epoch:
-            _recompute_bn_stats(runner, model, self.num_samples, 'FreezeBNHook',
+            _recompute_bn_stats(runner, self.num_samples, 'FreezeBNHook',
                                 'no usable training batch; the running BatchNorm '
                                 'statistics are frozen as they are')
         runner.logger.info(f'FreezeBNHook: BatchNorm layers in eval mode from epoch '

@@ -101,7 +101,6 @@ def tiny_train_config(data_root: str, work_dir: str, max_epochs: int = 2,
     return cfg
 
 
-
 def tiny_config_and_checkpoint(tmp_dir: str, frames: int = 1, val_frames: int = 2,
                                seed: int = 0):
     """A tiny synthetic data set under ``tmp_dir/data``, the shrunk small config dumped
@@ -122,6 +121,7 @@ def tiny_config_and_checkpoint(tmp_dir: str, frames: int = 1, val_frames: int = 
     ckpt = osp.join(tmp_dir, 'random.pth')
     torch.save({'state_dict': model.state_dict()}, ckpt)
     return config, ckpt
+
 
 @HOOKS.register_module()
 class SelfKillHook(Hook):
