@@ -218,3 +218,42 @@ def test_browse_tool(data, tmp_path):
     # boxes and the ground overlay change the picture w.r.t. the plain resized input
     plain = cv2.resize(cv2.imread(osp.join(root, '../dair_raw/image/000000.jpg')), (480, 288))
     assert np.abs(img[34:].astype(int) - plain.astype(int)).mean() > 3
+
+
+def test_pipeline_runs_with_one_blas_thread(data):
+    """prepare_data runs the pipeline with one BLAS thread (monogae.threads), with and
+    without the sample cache, and restores the limits afterwards."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+    from mmcv.transforms import BaseTransform
+    from mmdet3d.registry import TRANSFORMS
+
+    seen = []
+
+    def blas():
+        return [i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas']
+
+    @TRANSFORMS.register_module(name='_RecordBlasThreads', force=True)
+    class _RecordBlasThreads(BaseTransform):
+        def transform(self, results):
+            seen.append(blas())
+            return results
+
+    root, _ = data['dair']
+    with threadpool_limits(limits=2, user_api='blas'):
+        before = blas()
+        if max(before, default=1) < 2:  # e.g. OpenBLAS started with OMP_NUM_THREADS=1
+            pytest.skip('no BLAS library that runs more than one thread')
+        ds = _dataset('dair', root, pipeline=LOAD + [dict(type='_RecordBlasThreads')])
+        ds[0]
+        # the cached dataset runs known transforms only: record where it prepares a miss
+        ds = _dataset('dair', root, pipeline=LOAD, cache_samples=True)
+        prepare = ds._prepare_with
+
+        def recording(pipeline, index):
+            seen.append(blas())
+            return prepare(pipeline, index)
+
+        ds._prepare_with = recording
+        ds[0]
+        assert len(seen) == 2 and all(set(s) == {1} for s in seen), seen
+        assert blas() == before

@@ -46,7 +46,7 @@ else
 fi
 
 # 3. OpenMMLab stack and requirements
-if $PY -c 'import mmengine, mmdet, mmdet3d, scipy, numba, nuscenes, lyft_dataset_sdk, cv2, pytest
+if $PY -c 'import mmengine, mmdet, mmdet3d, scipy, threadpoolctl, numba, nuscenes, lyft_dataset_sdk, cv2, pytest
 assert mmengine.__version__ == "0.10.7" and mmdet.__version__ == "3.3.0" and mmdet3d.__version__ == "1.4.0"' >/dev/null 2>&1; then
   say "mmengine, mmdet, mmdet3d and requirements already installed: kept"
 else

@@ -32,7 +32,7 @@ from mmengine.logging import print_log
 
 from ..ground.camera_prior import (load_camera_ground_points, match_camera,
                                    points_without_frame)
-
+from ..threads import single_thread_blas
 from .converters.dair_v2x_i import CLASSES as DAIR_CLASSES
 from .converters.rope3d import CLASSES as ROPE3D_CLASSES
 from .sample_cache import SampleCache
@@ -207,18 +207,23 @@ class RoadsideMono3DDataset(Det3DDataset):
 
     def prepare_data(self, index: int):
         """As mmdet3d, but a failing pipeline (e.g. a missing or corrupt image) raises an
-        error naming the frame and the image file."""
+        error naming the frame and the image file.  The pipeline runs with one BLAS
+        thread (``monogae.threads``: its geometry is on tiny matrices)."""
         try:
-            if self._sample_cache is not None:
-                return self._sample_cache.get(
-                    int(index), lambda pipeline: self._prepare_with(pipeline, index))
-            return super().prepare_data(index)
+            with single_thread_blas():
+                return self._prepare(index)
         except Exception as err:
             info = self.get_data_info(index)
             raise RuntimeError(
                 f'{type(self).__name__}: cannot prepare {self._where(info)} '
                 f'(image {info.get("img_path")}): {_image_problem(info.get("img_path"), err)}'
             ) from err
+
+    def _prepare(self, index: int):
+        if self._sample_cache is not None:
+            return self._sample_cache.get(
+                int(index), lambda pipeline: self._prepare_with(pipeline, index))
+        return super().prepare_data(index)
 
     def _prepare_with(self, pipeline, index: int):
         """``Det3DDataset.prepare_data`` with another pipeline (the sample cache's)."""

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
+from ..threads import single_thread_blas
 from .camera import as_cam2img, project_points
 from .plane import backproject_to_plane, normalize_plane
 
@@ -182,7 +183,8 @@ def ground_triangles(cam2img, plane, bottom_centers, img_hw: Optional[Sequence[i
         stats['fallback'] = 'too_few_points'
         return out
     try:
-        tri = Delaunay(uv)
+        with single_thread_blas():
+            tri = Delaunay(uv)
     except QhullError:
         stats['fallback'] = 'degenerate_triangulation'
         return out
@@ -303,7 +305,11 @@ def refined_ground_map(cam2img, plane, bottom_centers, img_hw: Sequence[int], st
         lut = np.concatenate([[0], acc + 1])
         labels = lut[lab]
     else:
-        simplex = tris['delaunay'].find_simplex(grid_centers(img_hw, stride).reshape(-1, 2))
+        # one BLAS thread: the point location solves a 2x2 system per triangle, and a
+        # threaded OpenBLAS stalls on those beside a training step (monogae.threads)
+        with single_thread_blas():
+            simplex = tris['delaunay'].find_simplex(
+                grid_centers(img_hw, stride).reshape(-1, 2))
         simplex = simplex.reshape(hg, wg)
         labels = np.where(simplex >= 0, simplex + 1, 0)
         labels = np.where(tris['accepted'][np.maximum(simplex, 0)] & (simplex >= 0), labels, 0)
