@@ -5,7 +5,8 @@ calls LAPACK on tiny matrices: ``scipy.spatial.Delaunay.find_simplex`` solves on
 system per triangle, a few thousand per camera ground map.  numpy and scipy each bundle
 their own OpenBLAS, threaded by default with one thread per core.  Beside a training
 step's own threads (torch's OpenMP pool, which waits actively for a while after each
-parallel region) or another process on the same cores, a threaded OpenBLAS call on
+parallel region, unless ``OMP_WAIT_POLICY=PASSIVE``) or another process on the same
+cores, a threaded OpenBLAS call on
 such matrices can stall for seconds: measured on a 2-core host beside a training
 run, the barycentric transforms of 40 camera ground maps took 1.0-3.0 s in all (the
 slowest map 0.4-1.8 s, in a run of a single map up to 12 s) with the default two
@@ -16,7 +17,15 @@ same (docs/learning.md, twenty-third session).
 duration of a block (``threadpoolctl``) and restores the previous limits afterwards;
 the OpenMP pool of torch is not touched.  The controller that finds the libraries is
 made once, at the first block (the libraries of numpy and scipy are loaded by then:
-``monogae.ground`` imports scipy); a block costs about 0.03 ms.
+``monogae.ground`` imports scipy); a block costs about 0.03 ms.  It is a context
+manager and, called, a decorator (``@single_thread_blas()``): the ground maps'
+:func:`~monogae.ground.refined_ground_map` and
+:func:`~monogae.ground.ground_triangles` carry it, and
+``RoadsideMono3DDataset.prepare_data`` runs its whole pipeline in a block.
+
+The limits are a library's, not a thread's.  The pipeline runs in the main thread of
+its process (the training process, or a data-loader worker); an OpenBLAS whose thread
+count another thread has set may ignore a limit set from a second thread.
 """
 from __future__ import annotations
 

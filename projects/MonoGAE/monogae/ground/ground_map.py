@@ -114,6 +114,7 @@ def _empty_stats(num: int) -> Dict:
                 refined_cells=0, fallback='')
 
 
+@single_thread_blas()  # tiny LAPACK solves: see monogae.threads
 def ground_triangles(cam2img, plane, bottom_centers, img_hw: Optional[Sequence[int]] = None,
                      max_normal_angle: float = 15.0, collinear_tol: float = 0.01,
                      min_depth: float = 0.1, bounds_margin: float = 1.0) -> Dict:
@@ -183,8 +184,7 @@ def ground_triangles(cam2img, plane, bottom_centers, img_hw: Optional[Sequence[i
         stats['fallback'] = 'too_few_points'
         return out
     try:
-        with single_thread_blas():
-            tri = Delaunay(uv)
+        tri = Delaunay(uv)
     except QhullError:
         stats['fallback'] = 'degenerate_triangulation'
         return out
@@ -258,6 +258,7 @@ def rasterize_triangles(uv_tri: np.ndarray, img_hw: Sequence[int], stride: int =
     return labels
 
 
+@single_thread_blas()  # the point location solves a 2x2 system per triangle
 def refined_ground_map(cam2img, plane, bottom_centers, img_hw: Sequence[int], stride: int = 16,
                        max_normal_angle: float = 15.0, collinear_tol: float = 0.01,
                        min_depth: float = 0.1, bounds_margin: float = 1.0,
@@ -305,11 +306,7 @@ def refined_ground_map(cam2img, plane, bottom_centers, img_hw: Sequence[int], st
         lut = np.concatenate([[0], acc + 1])
         labels = lut[lab]
     else:
-        # one BLAS thread: the point location solves a 2x2 system per triangle, and a
-        # threaded OpenBLAS stalls on those beside a training step (monogae.threads)
-        with single_thread_blas():
-            simplex = tris['delaunay'].find_simplex(
-                grid_centers(img_hw, stride).reshape(-1, 2))
+        simplex = tris['delaunay'].find_simplex(grid_centers(img_hw, stride).reshape(-1, 2))
         simplex = simplex.reshape(hg, wg)
         labels = np.where(simplex >= 0, simplex + 1, 0)
         labels = np.where(tris['accepted'][np.maximum(simplex, 0)] & (simplex >= 0), labels, 0)
