@@ -12,7 +12,6 @@ alternate round by round over the same frames.  Prints the mean, median and maxi
 seconds a frame for each.
 """
 import argparse
-import contextlib
 import multiprocessing as mp
 import os.path as osp
 import sys
@@ -47,8 +46,6 @@ def main(argv=None):
 
     sys.path.insert(0, osp.dirname(osp.dirname(osp.abspath(__file__))))
     import monogae  # noqa: F401  (registers the components)
-    import monogae.datasets.roadside as roadside
-    import monogae.ground.ground_map as ground_map
     import monogae.threads as threads
     from mmdet3d.registry import DATASETS
 
@@ -63,10 +60,19 @@ def main(argv=None):
     if len(ds) < need:
         p.error(f'the dataset has {len(ds)} frames, the run needs {need}')
 
+    class _NoLimit:  # a controller whose limits change nothing
+        def limit(self, **kwargs):
+            return self
+
+        def restore_original_limits(self):
+            pass
+
+    # every single_thread_blas block (the dataset's and the ground maps' decorators)
+    # asks threads._get_controller for its libraries at entry: swap it to switch
+    controller = threads._get_controller
+
     def use(one_thread):
-        fn = threads.single_thread_blas if one_thread else contextlib.nullcontext
-        roadside.single_thread_blas = fn
-        ground_map.single_thread_blas = fn
+        threads._get_controller = controller if one_thread else _NoLimit
 
     stop = mp.Event()
     procs = [mp.Process(target=_busy, args=(stop,), daemon=True) for _ in range(args.load)]
