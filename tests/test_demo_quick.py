@@ -185,6 +185,18 @@ def test_data_from_reuses_matching_data_and_refuses_other_settings(tmp_path):
         frames=400, val_frames=100, scale=0.25, seed=1))))
     with pytest.raises(SystemExit, match='seed=1'):
         demo.reuse_data(str(src), variant, 0)
+    # data with further training frames (--extra-frames) are other data; a summary from
+    # before the option has none
+    (src / 'summary.json').write_text(json.dumps(dict(settings=dict(
+        frames=400, val_frames=100, scale=0.25, seed=0, extra_frames=2400))))
+    with pytest.raises(SystemExit, match='extra_frames=2400'):
+        demo.reuse_data(str(src), variant, 0)
+    demo.reuse_data(str(src), dict(variant, extra_frames=2400), 0)
+    (src / 'summary.json').write_text(json.dumps(dict(settings=dict(
+        frames=400, val_frames=100, scale=0.25, seed=0))))
+    demo.reuse_data(str(src), dict(variant, extra_frames=0), 0)
+    with pytest.raises(SystemExit, match='extra_frames=0'):
+        demo.reuse_data(str(src), dict(variant, extra_frames=8), 0)
     (src / 'summary.json').write_text('{not json')
     with pytest.raises(SystemExit, match='not valid JSON'):
         demo.reuse_data(str(src), variant, 0)

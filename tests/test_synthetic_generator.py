@@ -104,6 +104,32 @@ def test_scene_statistics(dair):
     assert ground_z.std() > 0.03 and np.abs(ground_z).max() < 3.0  # gentle, not flat
 
 
+def test_extra_train_frames_keep_the_held_out_frames(dair, tmp_path):
+    """More training frames come after the val and test frames: those stay the same files."""
+    out, _ = dair
+    more = str(tmp_path / 'more')
+    gt = make_synthetic('dair-v2x-i', more, frames=8, seed=5, val_frames=2, test_frames=1,
+                        sites=2, verbose=False, extra_train_frames=3)
+    split = json.load(open(osp.join(more, 'single-infrastructure-split-data.json')))
+    assert split == {'train': [f'{i:06d}' for i in range(8)] + ['000011', '000012', '000013'],
+                     'val': ['000008', '000009'], 'test': ['000010']}
+    assert len(json.load(open(osp.join(more, 'data_info.json')))) == 14
+    held_out = [f'{k}/{fid}.{ext}' for fid in ('000008', '000009', '000010')
+                for k, ext in (('image', 'jpg'), ('calib/camera_intrinsic', 'json'),
+                               ('calib/virtuallidar_to_camera', 'json'))]
+    held_out += ['label/camera/000008.json', 'label/camera/000009.json',
+                 'label/camera/000000.json']
+    match, mismatch, errors = filecmp.cmpfiles(out, more, held_out, shallow=False)
+    assert sorted(match) == sorted(held_out) and not mismatch and not errors
+    # the further frames are new labelled scenes on the same sites
+    assert gt['frames']['000011']['split'] == 'train' and gt['frames']['000011']['objects']
+    assert {gt['frames'][f]['site'] for f in ('000011', '000012')} == {0, 1}
+    assert not filecmp.cmp(osp.join(more, 'label/camera/000011.json'),
+                           osp.join(more, 'label/camera/000000.json'), shallow=False)
+    with pytest.raises(ValueError, match='extra-train-frames'):
+        make_synthetic('dair-v2x-i', str(tmp_path / 'bad'), 1, extra_train_frames=-1)
+
+
 def test_rope3d_layout(tmp_path):
     out = str(tmp_path / 'rope')
     make_synthetic('rope3d', out, frames=2, seed=1, val_frames=1, sites=2, verbose=False)

@@ -28,10 +28,13 @@ import time
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 CONFIG = osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py')
 
-# (train frames, val frames, epochs, image scale) of the two variants
+# (train frames, val frames, epochs, image scale, further training frames) of the two
+# variants
 VARIANTS = {
-    'default': dict(frames=400, val_frames=100, epochs=12, scale=0.25, val_interval=4),
-    'quick': dict(frames=16, val_frames=6, epochs=1, scale=0.25, val_interval=None),
+    'default': dict(frames=400, val_frames=100, epochs=12, scale=0.25, val_interval=4,
+                    extra_frames=0),
+    'quick': dict(frames=16, val_frames=6, epochs=1, scale=0.25, val_interval=None,
+                  extra_frames=0),
 }
 
 
@@ -41,6 +44,9 @@ def parse_args(argv=None):
     p.add_argument('--work-dir', default=osp.join(ROOT, 'work_dirs', 'demo'))
     p.add_argument('--frames', type=int, help='synthetic training frames')
     p.add_argument('--val-frames', type=int, help='synthetic validation frames')
+    p.add_argument('--extra-frames', type=int, default=0,
+                   help='further synthetic training frames, drawn after the validation '
+                        'frames: more training data, the same held-out frames')
     p.add_argument('--epochs', type=int, help='training epochs')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--train-seed', type=int, default=None,
@@ -215,8 +221,10 @@ def reuse_data(src, variant, seed):
                 had = json.load(f).get('settings', {})
             except json.JSONDecodeError as err:
                 raise SystemExit(f'[demo] --data-from: {summary} is not valid JSON ({err})')
+        had.setdefault('extra_frames', 0)  # work dirs from before the option
         for key, want in (('frames', variant['frames']),
                           ('val_frames', variant['val_frames']),
+                          ('extra_frames', variant.get('extra_frames', 0)),
                           ('scale', variant['scale']), ('seed', seed)):
             if key in had and had[key] != want:
                 raise SystemExit(f'[demo] --data-from {src}: its data has {key}='
@@ -348,6 +356,9 @@ def main(argv=None):
     for k in ('frames', 'val_frames', 'epochs'):
         if getattr(args, k) is not None:
             v[k] = getattr(args, k)
+    if args.extra_frames < 0:
+        raise SystemExit(f'[demo] --extra-frames {args.extra_frames}: must be >= 0')
+    v['extra_frames'] = args.extra_frames
     wd = osp.abspath(args.work_dir)
     raw, data = osp.join(wd, 'raw'), osp.join(wd, 'data') + '/'
     train_dir, test_dir = osp.join(wd, 'train'), osp.join(wd, 'test')
@@ -365,6 +376,7 @@ def main(argv=None):
         st.run('synthetic data', [py, 'tools/make_synthetic.py', '--format', 'dair-v2x-i',
                                   '--out', raw, '--frames', str(v['frames']),
                                   '--val-frames', str(v['val_frames']),
+                                  '--extra-train-frames', str(v['extra_frames']),
                                   '--seed', str(args.seed), '--scale', str(v['scale']),
                                   '--workers', str(args.workers)])
         split = osp.join(raw, 'split.json')
@@ -415,7 +427,7 @@ def main(argv=None):
                              (['--resume'] if args.resume else []) +
                              ['--cfg-options'] + opts)
     st.run('train', cmd, env=env)
-    iters_per_epoch = -(-v['frames'] // batch)  # drop_last is off
+    iters_per_epoch = -(-(v['frames'] + v['extra_frames']) // batch)  # drop_last is off
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
         ckpt = f.read().strip()
     metrics_json = osp.join(test_dir, 'metrics.json')
@@ -442,7 +454,8 @@ def main(argv=None):
     curve = learning_curve(train_dir, iters_per_epoch, final=(e, metrics))
     curve_png = plot_learning_curve(
         curve, osp.join(wd, 'learning_curve.png'),
-        title=f'synthetic {args.eval_split} split, {v["frames"]} training frames, '
+        title=f'synthetic {args.eval_split} split, '
+              f'{v["frames"] + v["extra_frames"]} training frames, '
               f'seed {args.seed}' +
               (f', training seed {train_seed}' if train_seed != args.seed else ''))
     pictures = sorted(glob.glob(osp.join(vis_dir, '**', '*.png'), recursive=True))

@@ -30,6 +30,9 @@ def parse_args(argv=None):
                    help='validation frames (default frames // 4)')
     p.add_argument('--test-frames', type=int, default=0,
                    help='dair-v2x-i only: unlabelled test frames')
+    p.add_argument('--extra-train-frames', type=int, default=0,
+                   help='further training frames, drawn after the val and test frames (the '
+                        'held-out frames stay those without them)')
     p.add_argument('--sites', type=int, default=4, help='number of intersections')
     p.add_argument('--workers', type=int, default=1, help='parallel processes')
     return p.parse_args(argv)
@@ -41,7 +44,8 @@ def main(argv=None):
     try:
         make_synthetic(args.format, args.out, args.frames, seed=args.seed, scale=args.scale,
                        val_frames=args.val_frames, test_frames=args.test_frames,
-                       sites=args.sites, workers=args.workers)
+                       sites=args.sites, workers=args.workers,
+                       extra_train_frames=args.extra_train_frames)
     except ValueError as err:
         print(f'error: {err}', file=sys.stderr)
         return 2

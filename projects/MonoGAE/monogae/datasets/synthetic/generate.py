@@ -205,7 +205,7 @@ def rope3d_frame_id(site: int, index: int) -> str:
 
 def make_synthetic(fmt: str, out: str, frames: int, seed: int = 0, scale: float = 0.25,
                    val_frames: Optional[int] = None, test_frames: int = 0, sites: int = 4,
-                   workers: int = 1, verbose: bool = True) -> dict:
+                   workers: int = 1, verbose: bool = True, extra_train_frames: int = 0) -> dict:
     """Generate a synthetic dataset in the raw layout ``fmt`` under ``out``.
 
     Args:
@@ -213,6 +213,11 @@ def make_synthetic(fmt: str, out: str, frames: int, seed: int = 0, scale: float 
         frames: number of training frames.
         val_frames: validation frames (default ``max(1, frames // 4)``).
         test_frames: DAIR-V2X-I only: unlabelled test frames (like the real test split).
+        extra_train_frames: further training frames, drawn after the validation and test
+            frames (frame indices ``frames + val_frames + test_frames`` on): the
+            validation and test frames stay those of the same ``frames``, ``val_frames``
+            and ``seed`` without them, so that runs with more training data are
+            measured on the same held-out frames.
         sites: number of intersections (camera installations); frame i uses site
             ``i % sites``.
         scale: written resolution relative to 1920x1080 (intrinsics scaled with it).
@@ -226,11 +231,14 @@ def make_synthetic(fmt: str, out: str, frames: int, seed: int = 0, scale: float 
         raise ValueError('--frames must be >= 1')
     if sites < 1:
         raise ValueError('--sites must be >= 1')
+    if extra_train_frames < 0:
+        raise ValueError('--extra-train-frames must be >= 0')
     if test_frames and fmt != 'dair-v2x-i':
         raise ValueError('--test-frames is only meaningful for dair-v2x-i (Rope3D has no test split)')
     width, height = written_size(scale)
     val_frames = max(1, frames // 4) if val_frames is None else int(val_frames)
-    splits = ['train'] * frames + ['val'] * val_frames + ['test'] * int(test_frames)
+    splits = (['train'] * frames + ['val'] * val_frames + ['test'] * int(test_frames) +
+              ['train'] * int(extra_train_frames))
     jobs = []
     for i, split in enumerate(splits):
         fid = f'{i:06d}' if fmt == 'dair-v2x-i' else rope3d_frame_id(i % sites, i)
@@ -281,7 +289,8 @@ def make_synthetic(fmt: str, out: str, frames: int, seed: int = 0, scale: float 
     _write_json(osp.join(out, 'synthetic_gt.json'), gt)
     n_obj = sum(len(r['objects']) for r in results)
     if verbose:
-        print(f'[make_synthetic] {fmt}: {len(results)} frames ({frames} train, {val_frames} val, '
+        print(f'[make_synthetic] {fmt}: {len(results)} frames ({frames + extra_train_frames} '
+              f'train, {val_frames} val, '
               f'{test_frames} test), {n_obj} labelled objects, {width}x{height}, '
               f'{elapsed:.1f} s -> {out}')
     gt['elapsed_s'] = elapsed
