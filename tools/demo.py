@@ -206,7 +206,8 @@ def plot_learning_curve(rows, out_png, cls='Car', iou='0.50', title=''):
 
 def reuse_data(src, variant, seed):
     """``(raw, data)`` dirs of an earlier demo work dir ``src``; refuses data made with
-    other settings (frames, val frames, scale, seed of its ``summary.json``)."""
+    other settings (frames, val frames, further training frames, scale, seed of its
+    ``summary.json``)."""
     src = osp.abspath(src)
     raw, data = osp.join(src, 'raw'), osp.join(src, 'data') + '/'
     for path in (osp.join(data, 'dair_v2x_i_infos_train.pkl'),
