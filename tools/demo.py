@@ -28,13 +28,10 @@ import time
 ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 CONFIG = osp.join(ROOT, 'configs', 'monogae_r18_synthetic.py')
 
-# (train frames, val frames, epochs, image scale, further training frames) of the two
-# variants
+# (train frames, val frames, epochs, image scale) of the two variants
 VARIANTS = {
-    'default': dict(frames=400, val_frames=100, epochs=12, scale=0.25, val_interval=4,
-                    extra_frames=0),
-    'quick': dict(frames=16, val_frames=6, epochs=1, scale=0.25, val_interval=None,
-                  extra_frames=0),
+    'default': dict(frames=400, val_frames=100, epochs=12, scale=0.25, val_interval=4),
+    'quick': dict(frames=16, val_frames=6, epochs=1, scale=0.25, val_interval=None),
 }
 
 
@@ -428,7 +425,8 @@ def main(argv=None):
                              (['--resume'] if args.resume else []) +
                              ['--cfg-options'] + opts)
     st.run('train', cmd, env=env)
-    iters_per_epoch = -(-(v['frames'] + v['extra_frames']) // batch)  # drop_last is off
+    train_frames = v['frames'] + v['extra_frames']
+    iters_per_epoch = -(-train_frames // batch)  # drop_last is off
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
         ckpt = f.read().strip()
     metrics_json = osp.join(test_dir, 'metrics.json')
@@ -456,7 +454,7 @@ def main(argv=None):
     curve_png = plot_learning_curve(
         curve, osp.join(wd, 'learning_curve.png'),
         title=f'synthetic {args.eval_split} split, '
-              f'{v["frames"] + v["extra_frames"]} training frames, '
+              f'{train_frames} training frames, '
               f'seed {args.seed}' +
               (f', training seed {train_seed}' if train_seed != args.seed else ''))
     pictures = sorted(glob.glob(osp.join(vis_dir, '**', '*.png'), recursive=True))
