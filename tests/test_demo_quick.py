@@ -15,8 +15,8 @@ def test_demo_quick_end_to_end(tmp_path):
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads((wd / 'summary.json').read_text())
-    assert set(summary['stage_seconds']) == {'synthetic data', 'convert', 'train', 'evaluate',
-                                             'evaluate_tta'}
+    # the flip test-time augmentation is evaluated in the evaluation's own process
+    assert set(summary['stage_seconds']) == {'synthetic data', 'convert', 'train', 'evaluate'}
     # the metric's own keys, for every class and difficulty
     for cls in ('Car', 'Pedestrian', 'Cyclist'):
         for diff in ('easy', 'moderate', 'hard'):
@@ -33,7 +33,8 @@ def test_demo_quick_end_to_end(tmp_path):
     assert 'AP3D|R40' in proc.stdout and 'summary' in proc.stdout
     assert 'results (synthetic val split)' in proc.stdout
     assert 'with flip test-time augmentation' in proc.stdout
-    assert ' --tta ' in proc.stdout
+    assert ' --also-tta ' in proc.stdout
+    assert osp.isfile(wd / 'test_tta' / 'metrics.json')
     # evaluated with the config the training run wrote (the model it trained)
     assert f"tools/test.py {wd / 'train' / 'monogae_r18_synthetic.py'} " in proc.stdout
     assert summary['settings']['eval_split'] == 'val' and summary['settings']['epochs'] == 1

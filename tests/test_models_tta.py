@@ -155,3 +155,39 @@ def test_tta_model_of_two_identical_views_is_the_detector_itself():
     assert flip_tta_config(wrapped).model.module.type == 'MonoGAE'  # idempotent
     with pytest.raises(ValueError, match='iou_thr'):
         MonoGAETTAModel(module=det, iou_thr=0.0)
+
+
+def _test_tool():
+    """tools/test.py as a module (its functions, without running an evaluation)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location('test_tool',
+                                                  osp.join(ROOT, 'tools', 'test.py'))
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+def test_also_tta_evaluates_flip_tta_second_without_pictures(tmp_path):
+    """``tools/test.py --also-tta``: the second evaluation of the same checkpoint is the
+    flip TTA one, in its own work dir, with its own metrics file and no pictures."""
+    tool = _test_tool()
+    args = tool.parse_args([SMALL_CFG, 'x.pth', '--work-dir', str(tmp_path / 'test'),
+                            '--show-dir', str(tmp_path / 'vis'), '--also-tta',
+                            '--metrics-json', 'plain.json', '--tta-metrics-json', 'tta.json'])
+    tta = tool.tta_evaluation_args(args, str(tmp_path / 'test') + '/')
+    assert tta.tta and not tta.also_tta and tta.show_dir is None and not tta.show
+    assert tta.work_dir == str(tmp_path / 'test_tta') and tta.metrics_json == 'tta.json'
+    assert tta.checkpoint == args.checkpoint and tta.config == args.config
+    # the plain evaluation's arguments are left as they were
+    assert not args.tta and args.show_dir == str(tmp_path / 'vis')
+    assert args.metrics_json == 'plain.json'
+    named = tool.parse_args([SMALL_CFG, 'x.pth', '--also-tta', '--tta-work-dir', 'w'])
+    assert tool.tta_evaluation_args(named, 'anything').work_dir == 'w'
+
+
+@pytest.mark.parametrize('argv', [['--also-tta', '--tta'], ['--also-tta', '--robustness'],
+                                  ['--tta-metrics-json', 'a.json'], ['--tta-work-dir', 'w']])
+def test_also_tta_refuses_arguments_it_cannot_honour(argv):
+    tool = _test_tool()
+    with pytest.raises(SystemExit):
+        tool.parse_args([SMALL_CFG, 'x.pth'] + argv)

@@ -7,7 +7,7 @@ from scipy.spatial import Delaunay
 from threadpoolctl import threadpool_info, threadpool_limits
 
 import monogae.ground.ground_map as gm
-from monogae.threads import single_thread_blas
+from monogae.threads import blas_limit_enabled, set_blas_limit, single_thread_blas
 
 
 def _blas_threads():
@@ -33,6 +33,22 @@ def test_limits_set_and_restored(two_blas_threads):
             assert set(_blas_threads()) == {1}
         assert set(_blas_threads()) == {1}
     assert _blas_threads() == two_blas_threads
+
+
+def test_the_limit_can_be_turned_off_and_on(two_blas_threads):
+    assert blas_limit_enabled()
+    assert set_blas_limit(False) is True
+    try:
+        assert not blas_limit_enabled()
+        with single_thread_blas():  # off: the libraries keep their threads
+            assert _blas_threads() == two_blas_threads
+            set_blas_limit(True)  # turned on inside an open block: that block limits nothing
+        assert _blas_threads() == two_blas_threads
+        with single_thread_blas():
+            assert set(_blas_threads()) == {1}
+        assert _blas_threads() == two_blas_threads
+    finally:
+        set_blas_limit(True)
 
 
 def test_restored_after_an_error(two_blas_threads):

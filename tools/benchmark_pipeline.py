@@ -60,19 +60,8 @@ def main(argv=None):
     if len(ds) < need:
         p.error(f'the dataset has {len(ds)} frames, the run needs {need}')
 
-    class _NoLimit:  # a controller whose limits change nothing
-        def limit(self, **kwargs):
-            return self
-
-        def restore_original_limits(self):
-            pass
-
-    # every single_thread_blas block (the dataset's and the ground maps' decorators)
-    # asks threads._get_controller for its libraries at entry: swap it to switch
-    controller = threads._get_controller
-
-    def use(one_thread):
-        threads._get_controller = controller if one_thread else _NoLimit
+    def use(one_thread):  # every single_thread_blas block, on or off
+        threads.set_blas_limit(one_thread)
 
     stop = mp.Event()
     procs = [mp.Process(target=_busy, args=(stop,), daemon=True) for _ in range(args.load)]

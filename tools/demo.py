@@ -8,7 +8,8 @@ one a user sees when running them by hand):
   2. tools/create_data.py     the real DAIR-V2X-I converter -> info files
   3. tools/train.py           the small CPU config with mmengine's runner
   4. tools/test.py            KITTI-style AP3D|R40 on the synthetic val split,
-                              with pictures (--show-dir)
+                              with pictures (--show-dir), then in the same process
+                              with flip test-time augmentation (--also-tta)
 Writes ``<work-dir>/summary.json`` (metrics as the metric reports them, wall time of each
 stage, paths) and prints a results table.
 """
@@ -366,7 +367,7 @@ def main(argv=None):
     t_start = time.time()
     print(f'[demo] variant: {"quick" if args.quick else "default"} {v}; work dir {wd}')
 
-    st = Stages(total=4 + with_tta_stage(args))
+    st = Stages(total=4)
     if args.data_from:
         raw, data = reuse_data(args.data_from, v, args.seed)
         print(f'[demo] stages 1-2 skipped: data of {args.data_from}')
@@ -435,19 +436,19 @@ def main(argv=None):
     run_cfg = osp.join(train_dir, osp.basename(args.config))
     if not osp.isfile(run_cfg):
         raise SystemExit(f'[demo] the training run wrote no config {run_cfg}')
+    # the plain evaluation (metrics + pictures) and, in the same process (one start-up),
+    # the flip test-time augmentation of the same checkpoint (monogae.models.tta); the
+    # learning curve stays that of the plain evaluations
+    tta_json = osp.join(test_dir + '_tta', 'metrics.json')
+    tta_args = (['--also-tta', '--tta-work-dir', test_dir + '_tta',
+                 '--tta-metrics-json', tta_json] if with_tta_stage(args) else [])
     st.run('evaluate', [py, 'tools/test.py', run_cfg, ckpt, '--work-dir', test_dir,
-                        '--show-dir', vis_dir, '--metrics-json', metrics_json,
-                        '--cfg-options'] + data_opts + args.cfg_options)
+                        '--show-dir', vis_dir, '--metrics-json', metrics_json] + tta_args +
+           ['--cfg-options'] + data_opts + args.cfg_options)
     with open(metrics_json) as f:
         metrics = json.load(f)
     metrics_tta = None
     if with_tta_stage(args):
-        # the same checkpoint on each image and its mirror image, predictions merged
-        # (monogae.models.tta); the learning curve stays that of the plain evaluations
-        tta_json = osp.join(test_dir + '_tta', 'metrics.json')
-        st.run('evaluate_tta', [py, 'tools/test.py', run_cfg, ckpt, '--tta', '--work-dir',
-                                test_dir + '_tta', '--metrics-json', tta_json,
-                                '--cfg-options'] + data_opts + args.cfg_options)
         with open(tta_json) as f:
             metrics_tta = json.load(f)
     curve = learning_curve(train_dir, iters_per_epoch, final=(e, metrics))

@@ -2,11 +2,16 @@
 
     python tools/test.py CONFIG CHECKPOINT [--work-dir DIR] [--show-dir DIR]
                          [--perturb roll=0.3,pitch=0.3 | --robustness [SIGMA]]
+                         [--tta | --also-tta [--tta-work-dir DIR] [--tta-metrics-json F]]
                          [--cfg-options k=v ...] [--launcher none|pytorch|slurm|mpi]
 
 ``--perturb`` inserts ``ExtrinsicPerturbation`` (seeded, reproducible) into the test
 pipeline; ``--robustness`` runs the paper's protocol (roll only, pitch only, both) and
-prints its table.
+prints its table.  ``--tta`` evaluates with flip test-time augmentation instead of the
+plain model; ``--also-tta`` evaluates the plain model first (with its pictures) and then,
+in the same process, the same checkpoint with flip test-time augmentation (its logs in
+``--tta-work-dir``, default ``WORK_DIR_tta``; its metrics in ``--tta-metrics-json``):
+one start-up (imports, config, dataset) instead of two.
 """
 import argparse
 import copy
@@ -43,6 +48,13 @@ def parse_args(argv=None):
     parser.add_argument('--tta', action='store_true',
                         help='flip test-time augmentation (monogae.models.tta: the image '
                         'and its mirror image, predictions merged)')
+    parser.add_argument('--also-tta', action='store_true',
+                        help='after the plain evaluation, also evaluate with flip test-time '
+                        'augmentation in the same process (no pictures)')
+    parser.add_argument('--tta-work-dir', default=None,
+                        help='work dir of the --also-tta evaluation (default: WORK_DIR_tta)')
+    parser.add_argument('--tta-metrics-json', default=None,
+                        help='write the --also-tta metrics to this JSON')
     parser.add_argument('--metrics-json', default=None,
                         help='also write the metrics (as the metric reports them) to this JSON')
     parser.add_argument('--cfg-options', nargs='+', action=DictAction,
@@ -51,6 +63,11 @@ def parse_args(argv=None):
                         default='none', help='job launcher')
     parser.add_argument('--local_rank', '--local-rank', type=int, default=0)
     args = parser.parse_args(argv)
+    if args.also_tta and (args.tta or args.robustness is not None):
+        parser.error('--also-tta adds a flip test-time augmentation evaluation to the plain '
+                     'one: not with --tta or --robustness')
+    if (args.tta_work_dir or args.tta_metrics_json) and not args.also_tta:
+        parser.error('--tta-work-dir and --tta-metrics-json need --also-tta')
     if 'LOCAL_RANK' not in os.environ:
         os.environ['LOCAL_RANK'] = str(args.local_rank)
     return args
@@ -129,7 +146,30 @@ def main(argv=None):
         print(f'[test] extrinsic perturbation: {p}')
     metrics = run_one(cfg)
     _dump(metrics, args.metrics_json)
+    if args.also_tta:
+        tta_args = tta_evaluation_args(args, cfg.work_dir)
+        tta_cfg = build_config(tta_args)
+        if args.perturb:
+            insert_extrinsic_perturbation(tta_cfg, **p)
+        print('[test] the same checkpoint with flip test-time augmentation '
+              f'(work dir {tta_cfg.work_dir})')
+        metrics_tta = run_one(tta_cfg)
+        _dump(metrics_tta, args.tta_metrics_json)
+        return metrics, metrics_tta
     return metrics
+
+
+def tta_evaluation_args(args, work_dir):
+    """The arguments of ``--also-tta``'s second evaluation: flip TTA, no pictures, its
+    own work dir (``--tta-work-dir``, else ``work_dir`` + ``_tta``)."""
+    tta_args = copy.copy(args)
+    tta_args.tta = True
+    tta_args.also_tta = False
+    tta_args.show = False
+    tta_args.show_dir = None
+    tta_args.work_dir = args.tta_work_dir or osp.normpath(work_dir) + '_tta'
+    tta_args.metrics_json = args.tta_metrics_json
+    return tta_args
 
 
 if __name__ == '__main__':

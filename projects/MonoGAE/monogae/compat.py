@@ -20,6 +20,15 @@ Imported first by ``monogae/__init__.py``; :func:`apply` is idempotent.
    backend, a DDP wrapper without ``device_ids`` that also synchronises BatchNorm, see
    ``monogae.engine.sync_bn``); ``tools/train.py`` and ``tools/test.py`` apply them when
    CUDA is absent.
+
+3. The cost of mmengine's config text.
+   A run of mmengine's runner formats the same config with yapf four times (its log,
+   ``dump_config``, the visualiser's backend, ``RuntimeInfoHook``): 0.8 s each for the
+   small config on a 2-core machine, 3.3 s of every ``tools/train.py`` and
+   ``tools/test.py`` run.  yapf's ``FormatCode`` is a pure function of its text and
+   style, so the name mmengine's config module calls is memoised
+   (:func:`_memoised_format_code`, keyed by both); the text written and logged is the
+   same.
 """
 import _codecs
 import pickle
@@ -108,6 +117,37 @@ def cpu_distributed_cfg(cfg):
     return cfg
 
 
+_FORMAT_CACHE_SIZE = 8
+
+
+def _memoised_format_code(format_code):
+    """``format_code`` (yapf's ``FormatCode(text, style_config=...)``) with its last
+    results kept, keyed by the text, the style and any other argument."""
+    cache = {}
+
+    def wrapped(unformatted_source, *args, **kwargs):
+        try:
+            key = (unformatted_source, repr(args), repr(sorted(kwargs.items())))
+        except Exception:  # pragma: no cover  (an unprintable argument: no caching)
+            return format_code(unformatted_source, *args, **kwargs)
+        if key not in cache:
+            if len(cache) >= _FORMAT_CACHE_SIZE:
+                cache.pop(next(iter(cache)))
+            cache[key] = format_code(unformatted_source, *args, **kwargs)
+        return cache[key]
+
+    wrapped.__wrapped__ = format_code
+    wrapped.cache = cache
+    return wrapped
+
+
+def _patch_config_formatting():
+    from mmengine.config import config as mm_config
+    fc = getattr(mm_config, 'FormatCode', None)
+    if fc is not None and not hasattr(fc, 'cache'):
+        mm_config.FormatCode = _memoised_format_code(fc)
+
+
 def apply():
     """Apply every fix (idempotent)."""
     global _APPLIED
@@ -117,6 +157,7 @@ def apply():
     if add is not None:  # torch >= 2.4
         add(checkpoint_safe_globals())
     _patch_cpu_dist_init()
+    _patch_config_formatting()
     _APPLIED = True
 
 

@@ -23,6 +23,10 @@ manager and, called, a decorator (``@single_thread_blas()``): the ground maps'
 :func:`~monogae.ground.ground_triangles` carry it, and
 ``RoadsideMono3DDataset.prepare_data`` runs its whole pipeline in a block.
 
+:func:`set_blas_limit` turns the limit off (and on again) for the whole process: a
+block then leaves the libraries' thread counts as they are (``tools/benchmark_pipeline.py``
+compares both).
+
 The limits are a library's, not a thread's.  The pipeline runs in the main thread of
 its process (the training process, or a data-loader worker); an OpenBLAS whose thread
 count another thread has set may ignore a limit set from a second thread.
@@ -33,12 +37,28 @@ import contextlib
 import threading
 from typing import Iterator
 
-__all__ = ['single_thread_blas']
+__all__ = ['single_thread_blas', 'set_blas_limit', 'blas_limit_enabled']
 
 _controller = None
 _lock = threading.Lock()
 _active = 0  # blocks open in this process (the limits are per library, not per thread)
 _limiter = None
+_enabled = True
+
+
+def set_blas_limit(enabled: bool) -> bool:
+    """Turn :func:`single_thread_blas`'s limit on or off for this process; returns the
+    previous setting.  Blocks opened while it is off limit nothing (also after it is
+    turned on again)."""
+    global _enabled
+    with _lock:
+        previous, _enabled = _enabled, bool(enabled)
+    return previous
+
+
+def blas_limit_enabled() -> bool:
+    """Whether :func:`single_thread_blas` limits the BLAS libraries (the default)."""
+    return _enabled
 
 
 def _get_controller():
@@ -59,7 +79,8 @@ def single_thread_blas() -> Iterator[None]:
     global _active, _limiter
     with _lock:
         if _active == 0:
-            _limiter = _get_controller().limit(limits=1, user_api='blas')
+            _limiter = (_get_controller().limit(limits=1, user_api='blas') if _enabled
+                        else None)
         _active += 1
     try:
         yield
@@ -68,4 +89,5 @@ def single_thread_blas() -> Iterator[None]:
             _active -= 1
             if _active == 0:
                 limiter, _limiter = _limiter, None
-                limiter.restore_original_limits()
+                if limiter is not None:
+                    limiter.restore_original_limits()
