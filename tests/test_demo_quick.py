@@ -39,6 +39,7 @@ def test_demo_quick_end_to_end(tmp_path):
     assert f"tools/test.py {wd / 'train' / 'monogae_r18_synthetic.py'} " in proc.stdout
     assert summary['settings']['eval_split'] == 'val' and summary['settings']['epochs'] == 1
     assert summary['settings']['flip'] is True
+    assert set(summary['settings']['omp_env']) == {'OMP_WAIT_POLICY', 'MONOGAE_MSDA_OPENMP'}
     # the learning curve: no validation during the quick run, the final evaluation only
     curve = summary['learning_curve']
     assert len(curve) == 1 and curve[0]['epoch'] == 1 and curve[0]['train_seconds'] > 0
@@ -520,3 +521,22 @@ def test_main_job_config_weighs_the_projected_centre_x30():
     assert paper.model.bbox_head.loss_center.loss_weight == 5.0
     head = MODELS.build(main.model).bbox_head
     assert head.loss_center.loss_weight == 150.0
+
+
+def test_training_and_evaluation_stages_wait_actively_unless_told_otherwise():
+    """The main job's training and evaluation stages run torch's OpenMP threads with
+    active waiting and the deformable-attention kernel on torch's team (the same
+    results, faster steps on a 2-core host), but only when the training process has the
+    cores to itself and the user set neither variable."""
+    demo = _demo_tool()
+    base = {'OMP_WAIT_POLICY': 'PASSIVE', 'PATH': '/bin'}
+    env = demo.stage_omp_env(base, loader_workers=0, procs=1, user_env={})
+    assert env['OMP_WAIT_POLICY'] == 'ACTIVE' and env['MONOGAE_MSDA_OPENMP'] == '1'
+    assert env['PATH'] == '/bin' and base['OMP_WAIT_POLICY'] == 'PASSIVE'  # a copy
+    # loader workers or several training processes share the cores: passive waiting
+    for kw in (dict(loader_workers=2, procs=1), dict(loader_workers=0, procs=2)):
+        assert demo.stage_omp_env(base, user_env={}, **kw) == base
+    # the user's own setting wins
+    user = {'OMP_WAIT_POLICY': 'PASSIVE'}
+    assert demo.stage_omp_env(base, 0, 1, user_env=user) == base
+    assert demo.stage_omp_env(base, 0, 1, user_env={'MONOGAE_MSDA_OPENMP': '0'}) == base

@@ -21,6 +21,10 @@ import os.path as osp
 import subprocess
 import sys
 
+# The user's own OpenMP settings, if any (read before the default below is set): the
+# training and evaluation stages keep them (see stage_omp_env).
+OMP_ENV_KEYS = ('OMP_WAIT_POLICY', 'MONOGAE_MSDA_OPENMP')
+USER_OMP_ENV = {k: os.environ[k] for k in OMP_ENV_KEYS if k in os.environ}
 # Idle OpenMP threads must not spin: with active waiting they starve the deformable-
 # attention kernel's own threads (measured: 2.7x slower training steps on 2 cores).
 os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
@@ -274,6 +278,32 @@ def schedule_options(schedulers, epochs):
     return opts
 
 
+# The training and evaluation stages' OpenMP settings when the user sets neither
+# variable: torch's threads wait actively between parallel regions, and the
+# deformable-attention kernel runs its ranges on torch's own OpenMP team instead of its
+# thread pool (which spinning threads would starve).  The kernel's results do not
+# depend on its threads (every range owns its outputs, no atomics), so the run is the
+# same; on a 2-core host its steps take 0.41 / 0.35 s against 0.49 / 0.41 s (epochs 1
+# and 2; docs/learning.md, twenty-fifth session).  Only for one training process
+# without data-loader workers: spinning threads slow down processes that share the
+# cores with them.
+FAST_OMP_ENV = {'OMP_WAIT_POLICY': 'ACTIVE', 'MONOGAE_MSDA_OPENMP': '1'}
+
+
+def stage_omp_env(env, loader_workers, procs, user_env=None):
+    """``env`` with the OpenMP settings of the training and evaluation stages.
+
+    :data:`FAST_OMP_ENV` when the training stage has the cores to itself (one process,
+    ``loader_workers == 0``) and the user set none of :data:`OMP_ENV_KEYS`
+    (``user_env``: the variables the user set, default :data:`USER_OMP_ENV`); else
+    ``env`` unchanged (the tools' passive waiting, or the user's own settings)."""
+    user_env = USER_OMP_ENV if user_env is None else user_env
+    env = dict(env)
+    if not user_env and loader_workers == 0 and procs == 1:
+        env.update(FAST_OMP_ENV)
+    return env
+
+
 def train_command(py, procs, args_after_script, threads=None):
     """``(cmd, env)`` of the training stage: ``tools/train.py`` itself for one process,
     else ``torchrun --standalone`` (one node, a free port) with ``procs`` processes and
@@ -420,12 +450,14 @@ def main(argv=None):
     if procs > 1:  # the batch of the config is the total: each process takes its share
         opts.append(f'train_dataloader.batch_size={batch // procs}')
     settings['procs'] = procs
+    omp_env = stage_omp_env({}, loader_workers, procs)
+    settings['omp_env'] = {k: omp_env.get(k, os.environ.get(k)) for k in OMP_ENV_KEYS}
     settings['resume'] = bool(args.resume)
     cmd, env = train_command(py, procs, [args.config, '--work-dir', train_dir,
                                          '--seed', str(train_seed)] +
                              (['--resume'] if args.resume else []) +
                              ['--cfg-options'] + opts)
-    st.run('train', cmd, env=env)
+    st.run('train', cmd, env=stage_omp_env(env, loader_workers, procs))
     train_frames = v['frames'] + v['extra_frames']
     iters_per_epoch = -(-train_frames // batch)  # drop_last is off
     with open(osp.join(train_dir, 'last_checkpoint')) as f:
@@ -444,7 +476,11 @@ def main(argv=None):
                  '--tta-metrics-json', tta_json] if with_tta_stage(args) else [])
     st.run('evaluate', [py, 'tools/test.py', run_cfg, ckpt, '--work-dir', test_dir,
                         '--show-dir', vis_dir, '--metrics-json', metrics_json] + tta_args +
-           ['--cfg-options'] + data_opts + args.cfg_options)
+           ['--cfg-options'] + data_opts + args.cfg_options,
+           # one process; its data loader's one worker process mostly waits (measured
+           # with the in-training validation: 0.088 s a frame, 0.11-0.12 with passive
+           # waiting)
+           env=stage_omp_env(os.environ, loader_workers=0, procs=1))
     with open(metrics_json) as f:
         metrics = json.load(f)
     metrics_tta = None
