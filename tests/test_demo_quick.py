@@ -39,7 +39,9 @@ def test_demo_quick_end_to_end(tmp_path):
     assert f"tools/test.py {wd / 'train' / 'monogae_r18_synthetic.py'} " in proc.stdout
     assert summary['settings']['eval_split'] == 'val' and summary['settings']['epochs'] == 1
     assert summary['settings']['flip'] is True
-    assert set(summary['settings']['omp_env']) == {'OMP_WAIT_POLICY', 'MONOGAE_MSDA_OPENMP'}
+    for stage in ('train', 'evaluate'):
+        assert set(summary['settings']['omp_env'][stage]) == {'OMP_WAIT_POLICY',
+                                                              'MONOGAE_MSDA_OPENMP'}
     # the learning curve: no validation during the quick run, the final evaluation only
     curve = summary['learning_curve']
     assert len(curve) == 1 and curve[0]['epoch'] == 1 and curve[0]['train_seconds'] > 0

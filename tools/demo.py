@@ -450,8 +450,14 @@ def main(argv=None):
     if procs > 1:  # the batch of the config is the total: each process takes its share
         opts.append(f'train_dataloader.batch_size={batch // procs}')
     settings['procs'] = procs
-    omp_env = stage_omp_env({}, loader_workers, procs)
-    settings['omp_env'] = {k: omp_env.get(k, os.environ.get(k)) for k in OMP_ENV_KEYS}
+    # the OpenMP settings of the training and the evaluation stage (see stage_omp_env;
+    # the evaluation is one process whose data loader's one worker mostly waits:
+    # measured with the in-training validation, 0.088 s a frame with active waiting,
+    # 0.11-0.12 s with passive waiting)
+    train_env = stage_omp_env(os.environ, loader_workers, procs)
+    eval_env = stage_omp_env(os.environ, loader_workers=0, procs=1)
+    settings['omp_env'] = {stage: {k: e.get(k) for k in OMP_ENV_KEYS}
+                           for stage, e in (('train', train_env), ('evaluate', eval_env))}
     settings['resume'] = bool(args.resume)
     cmd, env = train_command(py, procs, [args.config, '--work-dir', train_dir,
                                          '--seed', str(train_seed)] +
@@ -476,11 +482,7 @@ def main(argv=None):
                  '--tta-metrics-json', tta_json] if with_tta_stage(args) else [])
     st.run('evaluate', [py, 'tools/test.py', run_cfg, ckpt, '--work-dir', test_dir,
                         '--show-dir', vis_dir, '--metrics-json', metrics_json] + tta_args +
-           ['--cfg-options'] + data_opts + args.cfg_options,
-           # one process; its data loader's one worker process mostly waits (measured
-           # with the in-training validation: 0.088 s a frame, 0.11-0.12 with passive
-           # waiting)
-           env=stage_omp_env(os.environ, loader_workers=0, procs=1))
+           ['--cfg-options'] + data_opts + args.cfg_options, env=eval_env)
     with open(metrics_json) as f:
         metrics = json.load(f)
     metrics_tta = None
