@@ -191,3 +191,21 @@ def test_also_tta_refuses_arguments_it_cannot_honour(argv):
     tool = _test_tool()
     with pytest.raises(SystemExit):
         tool.parse_args([SMALL_CFG, 'x.pth'] + argv)
+
+
+def test_also_tta_runs_both_evaluations_without_persistent_loader_workers(tmp_path):
+    """Both evaluations of ``--also-tta`` get a one-pass test loader (a persistent
+    worker of the first waited out the loader's 5-s shutdown timeout); a plain
+    evaluation keeps the config's loader."""
+    tool = _test_tool()
+    ckpt = tmp_path / 'x.pth'
+    torch.save({'state_dict': {}, 'meta': {}}, str(ckpt))
+    base = [SMALL_CFG, str(ckpt), '--work-dir', str(tmp_path / 'test')]
+    plain = tool.build_config(tool.parse_args(base))
+    assert plain.test_dataloader.get('persistent_workers', True) is not False
+    args = tool.parse_args(base + ['--also-tta'])
+    first = tool.build_config(args)
+    second = tool.build_config(tool.tta_evaluation_args(args, first.work_dir))
+    for cfg in (first, second):
+        assert cfg.test_dataloader.persistent_workers is False
+    assert second.model.type == 'MonoGAETTAModel' and first.model.type != 'MonoGAETTAModel'
