@@ -74,12 +74,8 @@ def _check_precise_bn_tool(wd, summary, env):
 
 def _demo_tool():
     """tools/demo.py as a module (its functions, without running the main job)."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location('demo_tool',
-                                                  osp.join(ROOT, 'tools', 'demo.py'))
-    demo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(demo)
-    return demo
+    from test_eval_metric import load_tool
+    return load_tool('demo')
 
 
 def test_learning_curve_from_scalars_and_plot(tmp_path):

@@ -159,12 +159,8 @@ def test_tta_model_of_two_identical_views_is_the_detector_itself():
 
 def _test_tool():
     """tools/test.py as a module (its functions, without running an evaluation)."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location('test_tool',
-                                                  osp.join(ROOT, 'tools', 'test.py'))
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    return tool
+    from test_eval_metric import load_tool
+    return load_tool('test')
 
 
 def test_also_tta_evaluates_flip_tta_second_without_pictures(tmp_path):
