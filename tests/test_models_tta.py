@@ -189,19 +189,21 @@ def test_also_tta_refuses_arguments_it_cannot_honour(argv):
         tool.parse_args([SMALL_CFG, 'x.pth'] + argv)
 
 
-def test_also_tta_runs_both_evaluations_without_persistent_loader_workers(tmp_path):
-    """Both evaluations of ``--also-tta`` get a one-pass test loader (a persistent
-    worker of the first waited out the loader's 5-s shutdown timeout); a plain
-    evaluation keeps the config's loader."""
+def test_every_evaluation_runs_without_persistent_loader_workers(tmp_path):
+    """tools/test.py's test loader is one-pass (a persistent worker of the first of two
+    evaluations in one process waited out the loader's 5-s shutdown timeout): the plain,
+    the ``--also-tta`` and the robustness evaluations alike."""
     tool = _test_tool()
     ckpt = tmp_path / 'x.pth'
     torch.save({'state_dict': {}, 'meta': {}}, str(ckpt))
     base = [SMALL_CFG, str(ckpt), '--work-dir', str(tmp_path / 'test')]
+    src = Config.fromfile(SMALL_CFG)
+    assert src.test_dataloader.num_workers > 0  # the case that matters
     plain = tool.build_config(tool.parse_args(base))
-    assert plain.test_dataloader.get('persistent_workers', True) is not False
     args = tool.parse_args(base + ['--also-tta'])
     first = tool.build_config(args)
     second = tool.build_config(tool.tta_evaluation_args(args, first.work_dir))
-    for cfg in (first, second):
+    robust = tool.build_config(tool.parse_args(base + ['--robustness']))
+    for cfg in (plain, first, second, robust):
         assert cfg.test_dataloader.persistent_workers is False
     assert second.model.type == 'MonoGAETTAModel' and first.model.type != 'MonoGAETTAModel'

@@ -454,16 +454,16 @@ def main(argv=None):
     # the evaluation is one process whose data loader's one worker mostly waits:
     # measured with the in-training validation, 0.088 s a frame with active waiting,
     # 0.11-0.12 s with passive waiting)
-    train_env = stage_omp_env(os.environ, loader_workers, procs)
+    settings['resume'] = bool(args.resume)
+    cmd, train_env = train_command(py, procs, [args.config, '--work-dir', train_dir,
+                                               '--seed', str(train_seed)] +
+                                   (['--resume'] if args.resume else []) +
+                                   ['--cfg-options'] + opts)
+    train_env = stage_omp_env(train_env, loader_workers, procs)
     eval_env = stage_omp_env(os.environ, loader_workers=0, procs=1)
     settings['omp_env'] = {stage: {k: e.get(k) for k in OMP_ENV_KEYS}
                            for stage, e in (('train', train_env), ('evaluate', eval_env))}
-    settings['resume'] = bool(args.resume)
-    cmd, env = train_command(py, procs, [args.config, '--work-dir', train_dir,
-                                         '--seed', str(train_seed)] +
-                             (['--resume'] if args.resume else []) +
-                             ['--cfg-options'] + opts)
-    st.run('train', cmd, env=stage_omp_env(env, loader_workers, procs))
+    st.run('train', cmd, env=train_env)
     train_frames = v['frames'] + v['extra_frames']
     iters_per_epoch = -(-train_frames // batch)  # drop_last is off
     with open(osp.join(train_dir, 'last_checkpoint')) as f:

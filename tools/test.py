@@ -101,19 +101,18 @@ def build_config(args):
         flip_tta_config(cfg)
     if args.show or args.show_dir:
         cfg = trigger_visualization_hook(cfg, args)
-    if args.also_tta or getattr(args, 'second_of_two', False):
-        one_pass_test_loader(cfg)
-    return cfg
+    return one_pass_test_loader(cfg)
 
 
 def one_pass_test_loader(cfg):
     """The test loader's workers end with its one pass (``persistent_workers=False``).
 
-    With ``--also-tta`` two evaluations run in one process: a persistent worker of the
-    first is only shut down when its loader is collected, and that shutdown waited out
-    the data loader's 5-s join timeout (measured: 5.3 s of a 38.6-s run; 0.2 s
-    without persistence, the same metrics). A single pass gains nothing from
-    persistent workers."""
+    A test runs the loader once, so persistent workers gain nothing; where several
+    evaluations run in one process (``--also-tta``, ``--robustness``), a persistent
+    worker of an earlier one is only shut down when its loader is collected, and that
+    shutdown waited out the data loader's 5-s join timeout (measured with
+    ``--also-tta``: 5.3 s of a 38.6-s run; 0.2 s without persistence, the same
+    metrics)."""
     loader = cfg.get('test_dataloader')
     if loader is not None and loader.get('num_workers', 0):
         loader['persistent_workers'] = False
@@ -181,7 +180,6 @@ def tta_evaluation_args(args, work_dir):
     tta_args = copy.copy(args)
     tta_args.tta = True
     tta_args.also_tta = False
-    tta_args.second_of_two = True
     tta_args.show = False
     tta_args.show_dir = None
     tta_args.work_dir = args.tta_work_dir or osp.normpath(work_dir) + '_tta'
